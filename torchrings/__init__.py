@@ -1,0 +1,31 @@
+"""torchrings: active deformable rings in PyTorch (MODEL.md).
+
+The data's path: :mod:`params` (ModelParams) -> :mod:`state` (RingState, init_state)
+-> :mod:`neighbors` (cell list, Verlet table) -> :mod:`forces` (terms and energies)
+-> :mod:`integrate` (Euler-Maruyama) -> :mod:`simulation` (Simulation) ->
+:mod:`observables` -> writers (:mod:`run`).
+"""
+
+from __future__ import annotations
+
+from .forces import energy_terms, force_terms, forces, tension_contacts
+from .params import ModelParams
+from .simulation import Simulation
+from .state import RingState, init_state, stack_replicas
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ModelParams", "RingState", "Simulation", "energy_terms", "force_terms", "forces",
+    "init_state", "stack_replicas", "tension_contacts", "__version__",
+]
+
+
+def __getattr__(name: str):  # lazy: these pull in h5py / matplotlib / scipy
+    if name in ("observables",):
+        from . import observables as _obs
+        return _obs.observables
+    if name == "read_trajectory":
+        from .io.reader import read_trajectory
+        return read_trajectory
+    raise AttributeError(f"module 'torchrings' has no attribute {name!r}")

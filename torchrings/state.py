@@ -1,0 +1,214 @@
+"""Ring state: positions, polarities, types, replica index, step counter.
+
+One ``RingState`` holds ``B >= 1`` independent systems (replicas) of ``N`` rings
+each, flattened along the ring axis (TorchSim-style): per-particle fields have
+shape ``(B*N, n, ...)``, per-ring fields ``(B*N,)``, and ``system`` maps each ring to
+its replica. For one system (``B = 1``) ``positions`` is MODEL.md's ``(N, n, 2)``.
+Every replica has its own arena centred at the origin; replicas never interact.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from .params import ModelParams, default_dtype
+
+INIT_MODES = ("mixed", "segregated")
+
+
+@dataclass
+class RingState:
+    """State of ``n_systems`` replicas of ``N`` rings.
+
+    Attributes:
+        positions: ``(B*N, n, 2)`` particle positions, each ring counter-clockwise.
+        theta: ``(B*N,)`` polarity angles.
+        types: ``(B*N,)`` int64 ring types in {1, 2}.
+        system: ``(B*N,)`` int64 replica index of each ring.
+        step: integration step counter (time ``t = step * dt``).
+        n_systems: number of replicas ``B``.
+    """
+
+    positions: torch.Tensor
+    theta: torch.Tensor
+    types: torch.Tensor
+    system: torch.Tensor
+    step: int = 0
+    n_systems: int = 1
+
+    # -------------------------------------------------------------- shape info
+    @property
+    def n_rings(self) -> int:
+        """Total rings over all replicas (``B*N``)."""
+        return self.positions.shape[0]
+
+    @property
+    def rings_per_system(self) -> int:
+        return self.n_rings // self.n_systems
+
+    @property
+    def n_per_ring(self) -> int:
+        return self.positions.shape[1]
+
+    @property
+    def n_particles(self) -> int:
+        return self.positions.shape[0] * self.positions.shape[1]
+
+    @property
+    def device(self) -> torch.device:
+        return self.positions.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.positions.dtype
+
+    def time(self, dt: float) -> float:
+        """Simulation time ``step * dt``."""
+        return self.step * dt
+
+    def to(self, device: str | torch.device | None = None,
+           dtype: torch.dtype | str | None = None) -> RingState:
+        """A copy on another device and/or floating dtype."""
+        dt = default_dtype(dtype) if dtype is not None else self.dtype
+        return replace(
+            self,
+            positions=self.positions.to(device=device, dtype=dt),
+            theta=self.theta.to(device=device, dtype=dt),
+            types=self.types.to(device=device),
+            system=self.system.to(device=device),
+        )
+
+    def clone(self) -> RingState:
+        return replace(self, positions=self.positions.clone(), theta=self.theta.clone(),
+                       types=self.types.clone(), system=self.system.clone())
+
+    def replica(self, b: int) -> RingState:
+        """Replica ``b`` as a single-system state (a copy)."""
+        if not 0 <= b < self.n_systems:
+            raise ValueError(f"replica index {b} outside 0..{self.n_systems - 1}")
+        sl = slice(b * self.rings_per_system, (b + 1) * self.rings_per_system)
+        return RingState(self.positions[sl].clone(), self.theta[sl].clone(),
+                         self.types[sl].clone(), torch.zeros_like(self.system[sl]),
+                         step=self.step, n_systems=1)
+
+    # -------------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, object]:
+        """Tensors and counters, loadable with ``torch.load(weights_only=True)``."""
+        return {"positions": self.positions, "theta": self.theta, "types": self.types,
+                "system": self.system, "step": int(self.step),
+                "n_systems": int(self.n_systems)}
+
+    @classmethod
+    def from_state_dict(cls, d: dict[str, object]) -> RingState:
+        return cls(positions=d["positions"], theta=d["theta"], types=d["types"],
+                   system=d["system"], step=int(d["step"]), n_systems=int(d["n_systems"]))
+
+
+def stack_replicas(states: list[RingState]) -> RingState:
+    """Batch single-system states (same N, n) into one ``RingState``."""
+    if not states:
+        raise ValueError("stack_replicas needs at least one state")
+    shapes = {tuple(s.positions.shape) for s in states}
+    if len(shapes) != 1:
+        raise ValueError(f"replicas must have equal shapes, got {sorted(shapes)}")
+    steps = {s.step for s in states}
+    if len(steps) != 1:
+        raise ValueError(f"replicas must be at the same step, got {sorted(steps)}")
+    system = torch.cat([torch.full_like(s.system, b) for b, s in enumerate(states)])
+    return RingState(torch.cat([s.positions for s in states]),
+                     torch.cat([s.theta for s in states]),
+                     torch.cat([s.types for s in states]), system,
+                     step=states[0].step, n_systems=len(states))
+
+
+# ------------------------------------------------------------------ initial states
+def lattice_spacing(params: ModelParams) -> float:
+    """Hexagonal lattice spacing ``sqrt(2 A_r / (phi sqrt 3))`` (MODEL.md, "Initial conditions")."""
+    return math.sqrt(2.0 * params.A_r / (params.phi * math.sqrt(3.0)))
+
+
+def hex_sites(params: ModelParams) -> np.ndarray:
+    """The N hexagonal-lattice sites nearest the arena centre, nearest first (``(N, 2)``).
+
+    Ties in distance are broken by angle so that the set is deterministic.
+    """
+    a = lattice_spacing(params)
+    m = int(math.ceil(params.R0 / a)) + 3
+    i, j = np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1), indexing="ij")
+    x = a * (i + 0.5 * j)
+    y = a * (math.sqrt(3.0) / 2.0) * j
+    pts = np.stack([x.ravel(), y.ravel()], axis=1)
+    r = np.round(np.hypot(pts[:, 0], pts[:, 1]), 9)
+    ang = np.round(np.mod(np.arctan2(pts[:, 1], pts[:, 0]), 2 * np.pi), 9)
+    order = np.lexsort((ang, r))
+    if order.size < params.N:  # pragma: no cover - m is generous
+        raise RuntimeError("lattice too small")
+    return pts[order[: params.N]]
+
+
+def regular_ring(params: ModelParams) -> np.ndarray:
+    """Counter-clockwise regular n-gon of area A0 centred at the origin (``(n, 2)``)."""
+    n = params.n
+    rho = math.sqrt(2.0 * params.A0 / (n * math.sin(2.0 * math.pi / n)))
+    phi = 2.0 * math.pi * np.arange(n) / n
+    return rho * np.stack([np.cos(phi), np.sin(phi)], axis=1)
+
+
+def _init_one(params: ModelParams, mode: str, seed: int) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(seed)
+    sites = hex_sites(params)
+    ring = regular_ring(params)
+    rot = rng.uniform(0.0, 2.0 * np.pi, size=params.N)
+    c, s = np.cos(rot), np.sin(rot)
+    rx = c[:, None] * ring[None, :, 0] - s[:, None] * ring[None, :, 1]
+    ry = s[:, None] * ring[None, :, 0] + c[:, None] * ring[None, :, 1]
+    pos = np.stack([rx, ry], axis=2) + sites[:, None, :]
+    types = np.full(params.N, 2, dtype=np.int64)
+    if mode == "mixed":
+        types[rng.permutation(params.N)[: params.N1]] = 1
+    else:  # segregated: sites are sorted by distance, nearest first
+        types[: params.N1] = 1
+    theta = rng.uniform(0.0, 2.0 * np.pi, size=params.N)
+    return pos, theta, types
+
+
+def init_state(params: ModelParams, mode: str = "mixed", seed: int | list[int] = 0,
+               device: str | torch.device = "cpu",
+               dtype: torch.dtype | str = torch.float64,
+               replicas: int | None = None) -> RingState:
+    """Initial state of MODEL.md ("Initial conditions"), reproducible from ``seed``.
+
+    ``mixed``: rings on the N hexagonal sites nearest the centre, each a randomly
+    rotated regular n-gon of area A0, exactly ``round(f N)`` type-1 rings at random
+    sites, uniform random polarity. ``segregated``: the same with the type-1 rings on
+    the sites nearest the centre.
+
+    ``seed`` may be a list of seeds, one per replica; ``replicas=B`` with an int seed
+    uses seeds ``seed, seed+1, ..., seed+B-1``. The state is drawn on the CPU in
+    float64 and then moved, so it is the same on every device.
+    """
+    if mode not in INIT_MODES:
+        raise ValueError(f"init mode = {mode!r} is invalid: allowed are {INIT_MODES}")
+    if isinstance(seed, (list, tuple)):
+        seeds = [int(s) for s in seed]
+        if replicas is not None and replicas != len(seeds):
+            raise ValueError(f"replicas = {replicas} but {len(seeds)} seeds given")
+    else:
+        b = 1 if replicas is None else int(replicas)
+        if b < 1:
+            raise ValueError(f"replicas = {replicas} is invalid: allowed range is >= 1")
+        seeds = [int(seed) + k for k in range(b)]
+    dt = default_dtype(dtype)
+    states = []
+    for s in seeds:
+        pos, theta, types = _init_one(params, mode, s)
+        states.append(RingState(
+            positions=torch.as_tensor(pos, dtype=torch.float64).to(device=device, dtype=dt),
+            theta=torch.as_tensor(theta, dtype=torch.float64).to(device=device, dtype=dt),
+            types=torch.as_tensor(types).to(device=device),
+            system=torch.zeros(params.N, dtype=torch.int64, device=device)))
+    return stack_replicas(states)
