@@ -9,6 +9,7 @@ The data's path: :mod:`params` (ModelParams) -> :mod:`state` (RingState, init_st
 from __future__ import annotations
 
 from .forces import energy_terms, force_terms, forces, tension_contacts
+from .observables import observables, observables_per_replica
 from .params import ModelParams
 from .simulation import Simulation
 from .state import RingState, init_state, stack_replicas
@@ -17,14 +18,12 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ModelParams", "RingState", "Simulation", "energy_terms", "force_terms", "forces",
-    "init_state", "stack_replicas", "tension_contacts", "__version__",
+    "init_state", "observables", "observables_per_replica", "read_trajectory",
+    "stack_replicas", "tension_contacts", "__version__",
 ]
 
 
-def __getattr__(name: str):  # lazy: these pull in h5py / matplotlib / scipy
-    if name in ("observables",):
-        from . import observables as _obs
-        return _obs.observables
+def __getattr__(name: str):  # lazy: pulls in h5py
     if name == "read_trajectory":
         from .io.reader import read_trajectory
         return read_trajectory

@@ -100,12 +100,19 @@ def ring_neighbor_table(centres: torch.Tensor, cutoff: float,
     Returns:
         ``(R, K)`` int64 table, each row the sorted neighbour indices padded with the
         sentinel ``R`` (``K >= 1``). The relation is symmetric and excludes the ring itself.
+
+    Raises:
+        ValueError: some centre is NaN or infinite (a diverged state).
     """
     R = centres.shape[0]
     device = centres.device
     c = centres.detach()
     if R == 0:
         return torch.empty(0, 1, dtype=torch.int64, device=device)
+    bad = ~torch.isfinite(c).all(dim=1)
+    if bool(bad.any()):
+        raise ValueError(f"{int(bad.sum())} ring centre(s) are not finite (first: ring "
+                         f"{int(torch.nonzero(bad)[0])}); the state has diverged")
     if system is None:
         system = torch.zeros(R, dtype=torch.int64, device=device)
     pts = c
@@ -127,7 +134,6 @@ def ring_neighbor_table(centres: torch.Tensor, cutoff: float,
 def neighbor_type_counts(table: torch.Tensor,
                          types: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Neighbours of type 1 and of type 2 of each ring: ``(n_1, n_2)``, each ``(R,)`` int64."""
-    R = table.shape[0]
     pad = torch.cat([types, types.new_zeros(1)])
     nt = pad[table]
     return (nt == 1).sum(dim=1), (nt == 2).sum(dim=1)

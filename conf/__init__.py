@@ -1,0 +1,1 @@
+# Hydra configs of torchrings (installed as the package torchrings.conf).

@@ -1,0 +1,171 @@
+"""End-to-end tests of ``python -m torchrings.run`` (subprocesses, small N)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from torchrings import read_trajectory
+from torchrings.io.checkpoint import list_checkpoints, load_checkpoint
+
+SMALL = ["N=30", "dtype=float64", "log_every=0.2", "frame_every=0.5", "snapshot_every=1",
+         "checkpoint_every=0.5", "progress_every=1000"]
+DEFAULT_JOB = "N=30,dtype=float64"  # the job directory: the identity-defining overrides
+
+
+def run(args: list[str], cwd: Path, check: bool = True, **kw) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torchrings.run", *args], cwd=cwd,
+                          capture_output=True, text=True, env=env, timeout=300, **kw)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"run failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def events(job: Path) -> EventAccumulator:
+    ea = EventAccumulator(str(job / "tensorboard"),
+                          size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    ea.Reload()
+    return ea
+
+
+def final_positions(job: Path) -> torch.Tensor:
+    step, path = list_checkpoints(job / "checkpoints")[-1]
+    return load_checkpoint(path)["sim"]["state"]["positions"]
+
+
+def test_multirun_two_jobs_write_tensorboard_and_h5md(tmp_path: Path) -> None:
+    run(["-m", "Pe=0.2,0.4", *SMALL, "t_max=1", f"out={tmp_path / 'out'}"], cwd=tmp_path)
+    jobs = sorted(p.name for p in (tmp_path / "out").iterdir() if p.is_dir())
+    assert jobs == ["N=30,Pe=0.2,dtype=float64", "N=30,Pe=0.4,dtype=float64"]
+    for name in jobs:
+        job = tmp_path / "out" / name
+        ea = events(job)
+        tags = ea.Tags()
+        assert {"gamma", "M", "M_weight", "c_in", "area_mean"} <= set(tags["scalars"])
+        assert "energy/perimeter" in tags["scalars"]
+        steps = [e.step for e in ea.Scalars("gamma")]
+        assert steps == list(range(0, 101, 20))
+        gamma = np.array([e.value for e in ea.Scalars("gamma")])
+        assert np.all((gamma > 0.3) & (gamma < 1.0))
+        assert [e.step for e in ea.Images("snapshot")] == [0, 100]
+        assert "hparams" in ea.PluginTagToContent("hparams") or \
+            ea.PluginTagToContent("hparams")
+        traj = read_trajectory(job)
+        assert traj.positions.shape == (3, 30, 10, 2)
+        assert traj.positions.dtype == np.float32
+        assert list(traj.steps) == [0, 50, 100]
+        assert list(traj.observables["gamma"]["step"]) == list(range(0, 101, 20))
+        assert float(traj.parameters["Pe"]) == float(name.split(",")[1].split("=")[1])
+
+
+def _wait_for(cond, timeout: float) -> bool:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_kill9_then_resume_is_bitwise_equal(tmp_path: Path) -> None:
+    args = [*SMALL, "t_max=6"]
+    run([*args, f"out={tmp_path / 'a'}"], cwd=tmp_path)
+    job_a = tmp_path / "a" / DEFAULT_JOB
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torchrings.run", *args, f"out={tmp_path / 'b'}"]
+    job_b = tmp_path / "b" / DEFAULT_JOB
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    assert _wait_for(lambda: len(list_checkpoints(job_b / "checkpoints")) >= 1, 120)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = [s for s, _ in list_checkpoints(job_b / "checkpoints")]
+    assert max(done) < 600, "the run finished before it could be killed"
+    partial = read_trajectory(job_b)  # readable after a kill -9, up to the checkpoint
+    assert partial.steps.size >= 1 and partial.steps[-1] <= max(done)
+
+    out = run([*args, f"out={tmp_path / 'b'}"], cwd=tmp_path)
+    assert "resuming" in out.stdout + out.stderr
+    assert torch.equal(final_positions(job_a), final_positions(job_b))
+
+    ta, tb = read_trajectory(job_a), read_trajectory(job_b)
+    assert np.array_equal(tb.steps, np.arange(0, 601, 50))
+    assert np.array_equal(ta.positions, tb.positions)
+    for name in ("gamma", "M"):
+        assert np.array_equal(tb.observables[name]["step"], np.arange(0, 601, 20))
+        assert np.array_equal(ta.observables[name]["value"], tb.observables[name]["value"])
+    tb_steps = [e.step for e in events(job_b).Scalars("gamma")]
+    assert tb_steps == list(range(0, 601, 20))  # strictly increasing, no gap or duplicate
+
+    again = run([*args, f"out={tmp_path / 'b'}"], cwd=tmp_path)
+    assert "complete" in again.stdout + again.stderr
+    longer = run([*SMALL, "t_max=7", f"out={tmp_path / 'b'}"], cwd=tmp_path)
+    assert "resuming" in longer.stdout + longer.stderr
+    assert list_checkpoints(job_b / "checkpoints")[-1][0] == 700
+    assert read_trajectory(job_b).steps[-1] == 700
+
+
+@pytest.mark.parametrize("override, key", [
+    ("bogus_key=1", "bogus_key"),
+    ("N=abc", "N"),
+    ("N=1", "N"),
+    ("f=1.5", "f"),
+    ("resume=sometimes", "resume"),
+])
+def test_bad_input_exits_nonzero_naming_the_key(tmp_path: Path, override: str,
+                                                key: str) -> None:
+    proc = run([override, "t_max=0.1", f"out={tmp_path}"], cwd=tmp_path, check=False)
+    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.splitlines() if key in ln]
+    assert lines, proc.stderr
+    assert not any(tmp_path.rglob("*.pt"))
+
+
+def test_mismatched_checkpoint_is_refused_and_nothing_lost(tmp_path: Path) -> None:
+    job = tmp_path / "job"
+    run([*SMALL, "t_max=0.5", f"hydra.run.dir={job}"], cwd=tmp_path)
+    before = {p: p.read_bytes() for p in job.rglob("*") if p.is_file()
+              and ".hydra" not in p.parts and p.suffix != ".log"}
+    proc = run([*SMALL, "t_max=0.5", "Lambda=1.5", f"hydra.run.dir={job}"], cwd=tmp_path,
+               check=False)
+    assert proc.returncode == 2
+    msg = [ln for ln in proc.stderr.splitlines() if "different config" in ln]
+    assert len(msg) == 1 and "Lambda: 10.0 -> 1.5" in msg[0]
+    for p, data in before.items():
+        assert p.read_bytes() == data
+    never = run([*SMALL, "t_max=1", "resume=never", f"hydra.run.dir={job}"], cwd=tmp_path,
+                check=False)
+    assert never.returncode == 2 and "resume = never" in never.stderr
+    must = run([*SMALL, "resume=must", f"hydra.run.dir={tmp_path / 'fresh'}"], cwd=tmp_path,
+               check=False)
+    assert must.returncode == 2 and "resume = must" in must.stderr
+
+
+def test_sigterm_writes_checkpoint_and_resumes(tmp_path: Path) -> None:
+    args = [*SMALL, "t_max=20", "checkpoint_every=10", f"out={tmp_path}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    job = tmp_path / DEFAULT_JOB
+    proc = subprocess.Popen([sys.executable, "-m", "torchrings.run", *args], cwd=tmp_path,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert _wait_for(lambda: any((job / "trajectory").glob("*")) or
+                     (job / "tensorboard").is_dir(), 120)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, out
+    assert "SIGTERM" in out
+    steps = [s for s, _ in list_checkpoints(job / "checkpoints")]
+    assert len(steps) == 1 and 0 < steps[0] < 2000
+    traj = read_trajectory(job)
+    assert traj.observables["gamma"]["step"][-1] <= steps[0]

@@ -1,0 +1,1 @@
+"""Writers and readers: checkpoints, H5MD trajectory segments, TensorBoard."""
