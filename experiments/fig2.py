@@ -1,0 +1,94 @@
+"""Paper Fig. 2: gamma(t) for Lambda in {0.1, 1, 1.5, 10} and a snapshot of each final state.
+
+Reads the jobs of ``python -m torchrings.run -m +experiment=fig2`` (default
+``outputs/fig2``) and writes ``experiments/fig2/fig2.png`` (panel a: final snapshots,
+panel b: gamma(t), replica mean and spread), ``fig2.csv`` (the curves) and
+``fig2_summary.csv`` (final gamma per Lambda: mean over the last 10% of the run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from torchrings import ModelParams, read_trajectory
+from torchrings.analysis import replica_average
+from torchrings.config import PHYSICS_KEYS
+from torchrings.plotting import draw_positions
+from torchrings.sweep import find_jobs
+
+HERE = Path(__file__).parent / "fig2"
+
+
+def per_replica(values: np.ndarray) -> np.ndarray:
+    """Observable values as ``(replicas, times)``."""
+    return values[None, :] if values.ndim == 1 else values.T
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=Path, default=Path("outputs/fig2"))
+    ap.add_argument("--out", type=Path, default=HERE)
+    a = ap.parse_args()
+    jobs = sorted(find_jobs(a.runs), key=lambda j: -float(j.config["Lambda"]))
+    if not jobs:
+        raise SystemExit(f"no jobs under {a.runs}")
+    a.out.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(4.0 + 2.6 * len(jobs), 5.2))
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(2, len(jobs) + 2, height_ratios=[1, 0.08])
+    ax_g = fig.add_subplot(grid[0, len(jobs):])
+    rows, summary = {}, []
+    for k, job in enumerate(jobs):
+        lam = float(job.config["Lambda"])
+        params = ModelParams(**{key: job.config[key] for key in PHYSICS_KEYS})
+        traj = read_trajectory(job.path)
+        g = traj.observables["gamma"]
+        t, G = g["time"], per_replica(g["value"])
+        avg = replica_average(G)
+        ax_g.plot(t, avg.mean, label=f"$\\Lambda = {lam:g}$")
+        if G.shape[0] > 1:
+            ax_g.fill_between(t, avg.mean - avg.std, avg.mean + avg.std, alpha=0.25)
+        rows[lam] = (t, avg.mean, avg.std)
+        last = t >= 0.9 * t[-1]
+        summary.append({"Lambda": lam, "t_final": float(t[-1]),
+                        "gamma_final": float(np.nanmean(G[:, last])),
+                        "gamma_final_spread": float(np.nanstd(G[:, last].mean(axis=1))),
+                        "gamma_at_half": float(np.nanmean(G[:, np.abs(t - t[-1] / 2).argmin()])),
+                        "replicas": G.shape[0], "N": params.N})
+        ax = fig.add_subplot(grid[0, k])
+        first = traj.system == 0
+        draw_positions(traj.positions[-1][first], traj.types[first], params, ax=ax,
+                       title=f"$\\Lambda = {lam:g}$, t = {traj.times[-1]:.0f}")
+    ax_g.set_xlabel(r"$t/\tau_R$")
+    ax_g.set_ylabel(r"$\gamma$")
+    ax_g.set_ylim(0, 1)
+    ax_g.legend(frameon=False)
+    ax_g.set_title(f"N = {params.N}, Pe = {params.Pe:g}, f = {params.f:g}")
+    fig.tight_layout()
+    fig.savefig(a.out / "fig2.png", dpi=110)
+    with open(a.out / "fig2.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        lams = sorted(rows)
+        w.writerow(["t"] + [f"{s}_L{lam:g}" for lam in lams for s in ("gamma_mean", "gamma_std")])
+        T = min(len(rows[lam][0]) for lam in lams)
+        for i in range(T):
+            w.writerow([f"{rows[lams[0]][0][i]:g}"] +
+                       [f"{rows[lam][j][i]:.5f}" for lam in lams for j in (1, 2)])
+    with open(a.out / "fig2_summary.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(summary[0]))
+        w.writeheader()
+        w.writerows(sorted(summary, key=lambda r: r["Lambda"]))
+    for r in sorted(summary, key=lambda r: r["Lambda"]):
+        print(f"Lambda = {r['Lambda']:>5g}: gamma(t_final = {r['t_final']:.0f}) = "
+              f"{r['gamma_final']:.3f} +- {r['gamma_final_spread']:.3f}; at t/2: "
+              f"{r['gamma_at_half']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

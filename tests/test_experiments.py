@@ -1,0 +1,64 @@
+"""Every experiment config composes, runs a few steps at tiny N, and its analysis runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+import torchrings.run  # noqa: F401  (registers the schema and resolvers)
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
+TINY = ["N=12", "t_max=0.04", "log_every=0.01", "frame_every=0.02", "snapshot_every=0.04",
+        "checkpoint_every=0.02", "progress_every=1000"]
+ANALYSIS = {"fig2": "fig2.py", "fig3": "fig3.py", "fig3_segregated": "fig3.py",
+            "fig4": "fig4.py", "fig4_ratio": "fig4.py"}
+
+
+def test_every_experiment_has_an_analysis_script() -> None:
+    assert set(EXPERIMENTS) == set(ANALYSIS)
+    for script in ANALYSIS.values():
+        assert (ROOT / "experiments" / script).is_file()
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_experiment_config_composes(name: str) -> None:
+    with initialize_config_module(config_module="torchrings.conf", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[f"+experiment={name}"],
+                      return_hydra_config=True)
+    assert cfg.hydra.sweeper.params, "an experiment is a sweep"
+    assert str(cfg.out).startswith("outputs/")
+    if cfg.replica_Lambda is not None:
+        assert len(cfg.replica_Lambda) == cfg.replicas
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_experiment_runs_tiny_and_analyses(name: str, tmp_path: Path) -> None:
+    out = tmp_path / "runs"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-m", "torchrings.run", "-m", f"+experiment={name}",
+                           *TINY, f"out={out}"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    jobs = [p for p in out.iterdir() if (p / "checkpoints").is_dir()]
+    with initialize_config_module(config_module="torchrings.conf", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[f"+experiment={name}"],
+                      return_hydra_config=True)
+    n_jobs = 1
+    for values in cfg.hydra.sweeper.params.values():
+        n_jobs *= len(str(values).split(","))
+    assert len(jobs) == n_jobs
+    fig_dir = tmp_path / "fig"
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / ANALYSIS[name]),
+                           "--runs", str(out), "--out", str(fig_dir)]
+                          + (["--t-min", "0.01"] if "fig4" in name else []),
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    pngs = list(fig_dir.glob("*.png"))
+    assert len(pngs) == 1 and pngs[0].stat().st_size > 10_000
+    assert list(fig_dir.glob("*.csv"))
