@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.plugins.hparams import plugin_data_pb2
 
 from torchrings import read_trajectory
 from torchrings.io.checkpoint import list_checkpoints, load_checkpoint
@@ -58,8 +59,15 @@ def test_multirun_two_jobs_write_tensorboard_and_h5md(tmp_path: Path) -> None:
         gamma = np.array([e.value for e in ea.Scalars("gamma")])
         assert np.all((gamma > 0.3) & (gamma < 1.0))
         assert [e.step for e in ea.Images("snapshot")] == [0, 100]
-        assert "hparams" in ea.PluginTagToContent("hparams") or \
-            ea.PluginTagToContent("hparams")
+        hp = ea.PluginTagToContent("hparams")
+        start = plugin_data_pb2.HParamsPluginData.FromString(
+            hp["_hparams_/session_start_info"]).session_start_info
+        assert start.hparams["Pe"].number_value == float(name.split(",")[1].split("=")[1])
+        assert start.hparams["N"].number_value == 30
+        exp = plugin_data_pb2.HParamsPluginData.FromString(hp["_hparams_/experiment"])
+        metrics = {m.name.tag for m in exp.experiment.metric_infos}
+        assert {"final/gamma", "final/M"} <= metrics
+        assert {"final/gamma", "final/M"} <= set(tags["scalars"])
         traj = read_trajectory(job)
         assert traj.positions.shape == (3, 30, 10, 2)
         assert traj.positions.dtype == np.float32
