@@ -18,6 +18,8 @@ WALL_FORMS = ("sigma", "literal")
 
 #: Ratios to eps_P used when an energy is not given (MODEL.md, "Parameters").
 EPS_RATIOS = {"eps_c": 1.0, "eps_A": 35.0, "eps_adh": 5e-4}
+#: Energies that default (None) to their ratio to eps_P.
+OPTIONAL_ENERGIES = (*EPS_RATIOS, "F_w")
 
 
 @dataclass(frozen=True)
@@ -81,12 +83,34 @@ class ModelParams:
     wall_form: Literal["sigma", "literal"] = "sigma"
 
     def __post_init__(self) -> None:
+        self._coerce()
+        for name in ("eps_P", "sigma"):  # the derived defaults divide/scale by these
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"ModelParams.{name} = {value!r} is invalid: allowed range "
+                                 f"is {name} > 0 (finite)")
         for key, ratio in EPS_RATIOS.items():
             if getattr(self, key) is None:
-                object.__setattr__(self, key, ratio * float(self.eps_P))
+                object.__setattr__(self, key, ratio * self.eps_P)
         if self.F_w is None:
-            object.__setattr__(self, "F_w", float(self.eps_P) / float(self.sigma))
+            object.__setattr__(self, "F_w", self.eps_P / self.sigma)
         self._validate()
+
+    def _coerce(self) -> None:
+        """Numbers as float (ints exactly as int); anything else raises naming the field."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("N", "n"):
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"ModelParams.{f.name} = {value!r} must be an integer")
+            elif f.name == "wall_form":
+                continue
+            elif value is None and f.name in OPTIONAL_ENERGIES:
+                continue
+            else:
+                if isinstance(value, (bool, str)) or not isinstance(value, (int, float)):
+                    raise ValueError(f"ModelParams.{f.name} = {value!r} must be a number")
+                object.__setattr__(self, f.name, float(value))
 
     # ------------------------------------------------------------------ validation
     def _validate(self) -> None:
@@ -97,10 +121,6 @@ class ModelParams:
                     f"allowed range is {allowed}"
                 )
 
-        for name in ("N", "n"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"ModelParams.{name} = {value!r} must be an integer")
         need("N", self.N >= 2, "N >= 2")
         need("n", self.n >= 3, "n >= 3")
         need("f", 0.0 < self.f < 1.0, "0 < f < 1")
@@ -155,7 +175,7 @@ class ModelParams:
         return max(self.sigma, self.l_adh, self.l_Lambda)
 
     def tension_matrix(self) -> list[list[float]]:
-        """Line tensions ``Lambda_ab`` for a, b in (1, 2, M) (MODEL.md, "Differential line tension").
+        """Line tensions ``Lambda_ab``, a, b in (1, 2, M) (MODEL.md, "Differential line tension").
 
         ``Lambda_11 = Lambda_22 = Lambda_bar``, ``Lambda_12 = Lambda_21 = Lambda Lambda_bar``,
         ``Lambda_1M = 12 Lambda_bar``, ``Lambda_2M = 0``. Row/column 0, 1, 2 = type 1, 2, M.
