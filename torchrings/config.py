@@ -24,7 +24,7 @@ from .params import PER_REPLICA_KEYS, ModelParams
 NON_IDENTITY_KEYS = (
     "t_max", "log_every", "frame_every", "snapshot_every", "checkpoint_every",
     "keep_checkpoints", "progress_every", "resume", "device", "compile", "threads",
-    "check_every", "out",
+    "check_every", "out", "cluster",
 )
 
 

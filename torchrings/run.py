@@ -188,6 +188,9 @@ class Job:
             torch.set_num_threads(cfg["threads"])
         ckpt = self._load()
         sim = self._simulation(ckpt)
+        log.info("device %s, %s, %d torch threads, %d replica(s) of %d rings",
+                 sim.state.device, cfg["dtype"], torch.get_num_threads(), sim.state.n_systems,
+                 self.params[0].N)
         start = sim.state.step
         self.config_yaml = OmegaConf.to_yaml(OmegaConf.create(cfg))
         if ckpt is not None:
@@ -252,7 +255,6 @@ class Job:
         log.info("%s at step %d: checkpoint written; re-run the same command to resume",
                  name, step)
         raise SystemExit(128 + signum)
-        return self.last
 
 
 def _error(msg: str) -> None:

@@ -1,0 +1,1 @@
+# Cluster presets: a launcher plus the job keys it needs (+cluster=slurm).
