@@ -30,26 +30,46 @@ def per_replica(values: np.ndarray) -> np.ndarray:
     return values[None, :] if values.ndim == 1 else values.T
 
 
+def collect(jobs: list) -> dict[float, tuple]:
+    """Lambda -> (t, gamma (replicas, times), last snapshot of one replica, params).
+
+    Jobs may hold one Lambda (``Lambda``) or one per replica (``replica_Lambda``);
+    replicas of equal Lambda are pooled.
+    """
+    out: dict[float, tuple] = {}
+    for job in jobs:
+        cfg = job.config
+        params = ModelParams(**{key: cfg[key] for key in PHYSICS_KEYS})
+        traj = read_trajectory(job.path)
+        g = traj.observables["gamma"]
+        t, G = g["time"], per_replica(g["value"])
+        lams = cfg.get("replica_Lambda") or [cfg["Lambda"]] * G.shape[0]
+        for b, lam in enumerate(float(v) for v in lams):
+            sel = traj.system == b
+            snap = (traj.positions[-1][sel], traj.types[sel], float(traj.times[-1]))
+            if lam in out and out[lam][0].size == t.size:
+                out[lam] = (t, np.vstack([out[lam][1], G[b:b + 1]]), out[lam][2], params)
+            elif lam not in out:
+                out[lam] = (t, G[b:b + 1], snap, params)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=Path("outputs/fig2"))
     ap.add_argument("--out", type=Path, default=HERE)
     a = ap.parse_args()
-    jobs = sorted(find_jobs(a.runs), key=lambda j: -float(j.config["Lambda"]))
-    if not jobs:
+    series = collect(find_jobs(a.runs))
+    if not series:
         raise SystemExit(f"no jobs under {a.runs}")
     a.out.mkdir(parents=True, exist_ok=True)
-    fig = Figure(figsize=(4.0 + 2.6 * len(jobs), 5.2))
+    fig = Figure(figsize=(4.0 + 2.6 * len(series), 5.2))
     FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(2, len(jobs) + 2, height_ratios=[1, 0.08])
-    ax_g = fig.add_subplot(grid[0, len(jobs):])
+    grid = fig.add_gridspec(2, len(series) + 2, height_ratios=[1, 0.08])
+    ax_g = fig.add_subplot(grid[0, len(series):])
     rows, summary = {}, []
-    for k, job in enumerate(jobs):
-        lam = float(job.config["Lambda"])
-        params = ModelParams(**{key: job.config[key] for key in PHYSICS_KEYS})
-        traj = read_trajectory(job.path)
-        g = traj.observables["gamma"]
-        t, G = g["time"], per_replica(g["value"])
+    for k, lam in enumerate(sorted(series, reverse=True)):
+        t, G, (pos, types, t_snap), params = series[lam]
         avg = replica_average(G)
         ax_g.plot(t, avg.mean, label=f"$\\Lambda = {lam:g}$")
         if G.shape[0] > 1:
@@ -62,9 +82,8 @@ def main() -> None:
                         "gamma_at_half": float(np.nanmean(G[:, np.abs(t - t[-1] / 2).argmin()])),
                         "replicas": G.shape[0], "N": params.N})
         ax = fig.add_subplot(grid[0, k])
-        first = traj.system == 0
-        draw_positions(traj.positions[-1][first], traj.types[first], params, ax=ax,
-                       title=f"$\\Lambda = {lam:g}$, t = {traj.times[-1]:.0f}")
+        draw_positions(pos, types, params, ax=ax,
+                       title=f"$\\Lambda = {lam:g}$, t = {t_snap:.0f}")
     ax_g.set_xlabel(r"$t/\tau_R$")
     ax_g.set_ylabel(r"$\gamma$")
     ax_g.set_ylim(0, 1)
