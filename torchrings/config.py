@@ -110,7 +110,7 @@ def validate(cfg: dict[str, Any]) -> None:
                 "progress_every"):
         need(key, cfg[key] > 0, f"{key} > 0")
     need("keep_checkpoints", cfg["keep_checkpoints"] >= 1, "keep_checkpoints >= 1")
-    need("threads", cfg["threads"] >= 0, "threads >= 0 (0 = torch's default)")
+    need("threads", cfg["threads"] >= 0, "threads >= 0 (0 = automatic)")
     need("skin", cfg["skin"] > 0, "skin > 0")
     need("check_every", cfg["check_every"] >= 1, "check_every >= 1")
     for key in ("replica_Pe", "replica_Lambda"):

@@ -38,6 +38,10 @@ log = logging.getLogger("torchrings")
 CHECKPOINT_DIR = "checkpoints"
 #: Scalars shown as metrics in TensorBoard's HParams dashboard.
 METRICS = ("final/gamma", "final/M", "final/M_weight", "final/c_in")
+#: Below this many particles ``threads=0`` runs one torch thread.
+SMALL_SYSTEM = 10_000
+#: torch's own thread count, read before any job of a multirun changes it.
+TORCH_THREADS = torch.get_num_threads()
 #: Signals that checkpoint and stop a job (USR2: SLURM/submitit preemption and timeout).
 STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGINT", "SIGUSR2")
                      if hasattr(signal, n))
@@ -103,6 +107,15 @@ class Job:
         self.last: dict[str, float] = {}
 
     # ------------------------------------------------------------------ setup
+    def threads(self) -> int:
+        """torch CPU threads: ``threads``, or with ``threads=0`` one thread below
+        ``SMALL_SYSTEM`` particles (a second thread does not pay there, and on a busy
+        machine it is several times slower: benchmarks/RESULTS.md), else torch's default."""
+        if self.cfg["threads"]:
+            return int(self.cfg["threads"])
+        particles = self.cfg["replicas"] * self.params[0].N * self.params[0].n
+        return 1 if particles < SMALL_SYSTEM else TORCH_THREADS
+
     def _device(self) -> torch.device:
         dev = torch.device(self.cfg["device"])
         if dev.type == "cuda" and not torch.cuda.is_available():
@@ -184,8 +197,7 @@ class Job:
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, float]:
         cfg = self.cfg
-        if cfg["threads"]:
-            torch.set_num_threads(cfg["threads"])
+        torch.set_num_threads(self.threads())
         ckpt = self._load()
         sim = self._simulation(ckpt)
         log.info("device %s, %s, %d torch threads, %d replica(s) of %d rings",
