@@ -76,7 +76,7 @@ class RunConfig:
     # --- performance
     compile: bool = False
     threads: int = 0
-    skin: float = 0.4
+    skin: float = 1.0
     check_every: int = 1
     out: str = "outputs"
 

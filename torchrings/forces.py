@@ -9,12 +9,13 @@ All functions are device- and dtype-agnostic and free of host synchronisation.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
-from .neighbors import radius_table, replica_offsets
+from .neighbors import radius_table, replica_offsets, ring_of
 from .params import ModelParams, check_replicas
 from .state import RingState
 
@@ -353,3 +354,285 @@ def tension_contacts(state: RingState, params: ModelParams | Sequence[ModelParam
     _, r = gather_separations(x, pairs.table)
     rn = torch.sqrt((x * x).sum(-1))
     return contact_tension(r, pairs, rn, state.types, state.system, c)
+
+
+# ---------------------------------------------------------------------- the step's kernels
+#: Columns (particles) per block of the eager step: its temporaries stay in cache.
+EAGER_BLOCK = 1 << 13
+#: Codes of a slot of :class:`StepPairs`: sentinel or same ring, other ring of type 2 / 1.
+CODE_SAME, CODE_TYPE2, CODE_TYPE1 = 0, 1, 2
+
+
+#: Bits of a packed slot of :class:`StepPairs` below the code (index < 2**29).
+INDEX_BITS = 29
+INDEX_MASK = (1 << INDEX_BITS) - 1
+
+
+@dataclass
+class StepPairs:
+    """The neighbour table of the step: narrow, transposed, split into main and overflow.
+
+    Derived from the Verlet list at every build. Same-ring pairs farther apart than
+    ``sigma + skin`` are dropped (only the core term, ``r <= sigma``, acts within a ring),
+    and each particle's first ``K0`` neighbours sit in ``main[:, p]`` (a ``(K0, P)``
+    table, column = particle, so that the step vectorises over particles); the few
+    particles with more have their remaining neighbours in one column of ``ov``
+    (``(K1, Q)``), added back through the gather ``ov_slot``. Every force is still a sum
+    over one particle's own slots: gather only, deterministic. A slot packs the
+    neighbour index and its code (:data:`CODE_SAME`, :data:`CODE_TYPE2`,
+    :data:`CODE_TYPE1`) as ``index | code << INDEX_BITS`` in an int32; unused slots hold
+    the sentinel ``P`` (code 0). Shapes are capacities that only grow.
+
+    Attributes:
+        main: ``(K0, P)`` packed slots.
+        ov: ``(K1, Q)`` packed slots of the overflow columns.
+        ov_rows: ``(Q,)`` int64 particle of each overflow column (``P`` = unused).
+        ov_slot: ``(P,)`` int64 overflow column of each particle (``Q`` = none).
+        capacity: ``(K0, K1, Q)``.
+        blocks: the eager step's per-block arrays (:meth:`prepare_eager`), or None.
+    """
+
+    main: torch.Tensor
+    ov: torch.Tensor
+    ov_rows: torch.Tensor
+    ov_slot: torch.Tensor
+    capacity: tuple[int, int, int]
+    blocks: list | None = None
+
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        return (self.main, self.ov, self.ov_rows, self.ov_slot)
+
+    def prepare_eager(self, block: int, eps_adh: float, dtype: torch.dtype) -> StepPairs:
+        """Per-block contiguous arrays for the eager step: ``(start, stop, idx, adh, other,
+        type1)`` with the slot flags as floats (``adh = eps_adh`` on other-ring slots);
+        the overflow columns are the last block (``start = None``)."""
+        P = self.main.shape[1]
+        out = []
+
+        def pack(pk, a, b):
+            code = pk >> INDEX_BITS
+            other = (code > 0).to(dtype)
+            return (a, b, (pk & INDEX_MASK).reshape(-1).contiguous(), other * eps_adh, other,
+                    (code == CODE_TYPE1).to(dtype))
+
+        for a in range(0, P, block):
+            b = min(a + block, P)
+            out.append(pack(self.main[:, a:b], a, b))
+        out.append(pack(self.ov, None, None))
+        self.blocks = out
+        return self
+
+
+def _round_up(v: int, m: int) -> int:
+    return -(-int(v) // m) * m
+
+
+def choose_capacity(counts: torch.Tensor, old: tuple[int, int, int] | None,
+                    growth: float = 1.5, adapt: bool = True) -> tuple[int, int, int]:
+    """``(K0, K1, Q)`` for per-particle neighbour ``counts``.
+
+    ``K0`` minimises the slots ``K0 P + K1 Q`` of the present counts; it is kept while
+    it stays within 30% of the best (and then only grows), and between changes of
+    ``K0``, ``K1`` and ``Q`` only grow, with headroom: the shapes change a bounded
+    number of times.
+    """
+    P = counts.shape[0]
+    hist = torch.bincount(counts, minlength=1).tolist()
+    kmax = len(hist) - 1
+    above = [0] * (kmax + 2)  # above[k]: particles with more than k neighbours
+    for k in range(kmax - 1, -1, -1):
+        above[k] = above[k + 1] + hist[k + 1]
+
+    def cost(k0: int) -> float:
+        q = above[k0] if k0 <= kmax else 0
+        return k0 * P + growth * growth * max(kmax - k0, 1) * max(q, 16)
+
+    best = min(range(1, max(kmax, 1) + 1), key=cost)
+    if old is None or (adapt and best > old[0] and cost(old[0]) > 1.3 * cost(best)):
+        K0, K1, Q = best, 0, 0
+    else:
+        K0, K1, Q = old
+    need_k1 = max(kmax - K0, 1)
+    need_q = above[K0] if K0 <= kmax else 0
+    if need_k1 > K1:
+        K1 = max(need_k1, int(math.ceil(need_k1 * growth)))
+    if need_q > Q:
+        Q = _round_up(max(need_q, math.ceil(need_q * growth)), 16)
+    return K0, K1, max(Q, 16)
+
+
+def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.Tensor,
+               P: int, n: int, types: torch.Tensor, same_ring_radius: float,
+               capacity: tuple[int, int, int] | None, adapt: bool = True) -> StepPairs:
+    """Build :class:`StepPairs` from a Verlet list's compact pairs (see
+    :func:`torchrings.neighbors.neighbour_pairs`) of rings of ``n`` particles, with at
+    least ``capacity`` (see :func:`choose_capacity`; ``adapt=False`` keeps its K0)."""
+    device = i.device
+    rings = ring_of(P, n, device)
+    ring_j = rings.index_select(0, j)
+    other = rings.index_select(0, i) != ring_j
+    keep = (other | (d2 <= same_ring_radius * same_ring_radius)).nonzero().squeeze(1)
+    i, j, group = i.index_select(0, keep), j.index_select(0, keep), group.index_select(0, keep)
+    other, ring_j = other.index_select(0, keep), ring_j.index_select(0, keep)
+    type1 = (types == 1).index_select(0, ring_j)
+    code = other.to(torch.int32) + (other & type1).to(torch.int32)  # CODE_* values
+    per = torch.bincount(group, minlength=P)
+    rank = torch.arange(group.shape[0], device=device) - (
+        torch.cumsum(per, 0) - per).index_select(0, group)
+    counts = torch.bincount(i, minlength=P)
+    K0, K1, Q = choose_capacity(counts, capacity, adapt=adapt)
+    if P >= 1 << INDEX_BITS:
+        raise ValueError(f"{P} particles: the step table packs indices below 2**{INDEX_BITS}")
+    packed = j.to(torch.int32) | (code.to(torch.int32) << INDEX_BITS)
+    main_t = torch.full((K0, P), P, dtype=torch.int32, device=device)
+    sel = (rank < K0).nonzero().squeeze(1)
+    flat = rank.index_select(0, sel) * P + i.index_select(0, sel)
+    main_t.view(-1).index_put_((flat,), packed.index_select(0, sel))
+    ov_rows = (counts > K0).nonzero().squeeze(1)
+    q = ov_rows.shape[0]
+    ov_slot = torch.full((P,), Q, dtype=torch.int64, device=device)
+    ov_slot[ov_rows] = torch.arange(q, device=device)
+    ov_rows = torch.cat([ov_rows, ov_rows.new_full((Q - q,), P)])
+    ov_t = torch.full((K1, Q), P, dtype=torch.int32, device=device)
+    extra = (rank >= K0).nonzero().squeeze(1)
+    if extra.numel():
+        flat = (rank.index_select(0, extra) - K0) * Q + ov_slot.index_select(
+            0, i.index_select(0, extra))
+        ov_t.view(-1).index_put_((flat,), packed.index_select(0, extra))
+    return StepPairs(main_t, ov_t, ov_rows, ov_slot, (K0, K1, Q))
+
+
+def step_constants(c: Coefficients) -> tuple:
+    """The scalar constants of the step (a hashable tuple of Python floats and a bool)."""
+    return (c.eps_P / c.l0, 1.0 / c.l0, c.eps_A / c.A0, 1.0 / c.A0, c.eps_c, c.eps_adh,
+            1.0 / c.sigma, c.sigma * c.sigma, c.l_adh * c.l_adh,
+            c.l_Lambda * c.l_Lambda, c.R0, 0.5 * c.sigma,
+            c.F_w / (c.R0 if c.literal_wall else c.sigma), c.dt, c.mu)
+
+
+def _take(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return src.index_select(0, idx.reshape(-1)).view(idx.shape)
+
+
+def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.Tensor,
+               pk: torch.Tensor, k: tuple
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Core + adhesion force and tension contact counts of the columns of one block.
+
+    ``xs, ys``: ``(P+1,)`` coordinates with the sentinel last; ``px, py``: ``(m,)`` the
+    columns' own coordinates; ``pk``: ``(K, m)`` packed slots (see :class:`StepPairs`).
+    Returns ``(fx, fy, n1, n_all)``, each ``(m,)``: ``sum coef (x_k - x_i)`` (the pair
+    force is ``-fx / sigma``) and the numbers of type-1 and of all other-ring particles
+    within ``l_Lambda``.
+    """
+    eps_c, eps_adh, inv_s, s2, la2, lL2 = k[4], k[5], k[6], k[7], k[8], k[9]
+    idx = pk & INDEX_MASK
+    code = pk >> INDEX_BITS
+    gx = _take(xs, idx) - px  # x_k - x_i
+    gy = _take(ys, idx) - py
+    r2 = gx * gx + gy * gy
+    other = code > 0
+    w = torch.where(r2 <= s2, eps_c, (other & (r2 <= la2)).to(xs.dtype) * eps_adh)
+    coef = w * (torch.rsqrt(r2.clamp(min=1e-30)) - inv_s)
+    fx = (coef * gx).sum(0)
+    fy = (coef * gy).sum(0)
+    cont = (other & (r2 <= lL2)).to(xs.dtype)
+    n_all = cont.sum(0)
+    n1 = torch.where(code == CODE_TYPE1, cont, 0.0).sum(0)
+    return fx, fy, n1, n_all
+
+
+def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: tuple
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`pair_block` over the eager blocks of ``sp``, with fewer, in-place ops."""
+    eps_c, inv_s, s2, la2, lL2 = k[4], k[6], k[7], k[8], k[9]
+    xy = torch.stack([xs, ys])  # (2, P+1)
+    res = []
+    for a, b, idx, adh, other, type1 in sp.blocks:
+        if a is None:
+            own = xy.index_select(1, sp.ov_rows)
+            m = own.shape[1]
+        else:
+            own = xy[:, a:b]
+            m = b - a
+        kk = idx.shape[0] // m
+        g = xy.index_select(1, idx).view(2, kk, m).sub_(own[:, None, :])  # x_k - x_i
+        r2 = g[0] * g[0]
+        r2.addcmul_(g[1], g[1])
+        near = r2 <= la2
+        w = adh.view(kk, m).mul(near).masked_fill_(r2 <= s2, eps_c)  # eps of each slot
+        contact = near if lL2 == la2 else (r2 <= lL2)
+        coef = r2.clamp_(min=1e-30).rsqrt_().sub_(inv_s).mul_(w)
+        f = g.mul_(coef).sum(1)  # (2, m)
+        res.append((f, other.view(kk, m).mul(contact).sum(0),
+                    type1.view(kk, m).mul(contact).sum(0)))
+    ov = res.pop()
+    f = torch.cat([r[0] for r in res], dim=1) if len(res) > 1 else res[0][0]
+    na = torch.cat([r[1] for r in res]) if len(res) > 1 else res[0][1]
+    n1 = torch.cat([r[2] for r in res]) if len(res) > 1 else res[0][2]
+    zero = f.new_zeros(2, 1)
+    f = f + torch.cat([ov[0], zero], dim=1).index_select(1, sp.ov_slot)
+    z1 = na.new_zeros(1)
+    na = na + torch.cat([ov[1], z1]).index_select(0, sp.ov_slot)
+    n1 = n1 + torch.cat([ov[2], z1]).index_select(0, sp.ov_slot)
+    return f[0], f[1], n1, na
+
+
+def step_force(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
+               lam_rows: torch.Tensor, k: tuple) -> torch.Tensor:
+    """Total force ``(R, n, 2)`` of MODEL.md on positions ``x`` (the step's hot path).
+
+    ``sp`` is :meth:`StepPairs.tensors` (all particles at once: the form for
+    ``torch.compile``) or a :class:`StepPairs` prepared with
+    :meth:`StepPairs.prepare_eager` (blocks of particles, so that the temporaries stay
+    in cache). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
+    Lambda_{aM}`` of each ring.
+    """
+    R, n, _ = x.shape
+    P = R * n
+    xx = x[..., 0]
+    yy = x[..., 1]
+    xs = torch.cat([xx.reshape(-1), xx.new_full((1,), SENTINEL_COORD)])
+    ys = torch.cat([yy.reshape(-1), yy.new_full((1,), SENTINEL_COORD)])
+    if isinstance(sp, StepPairs):  # eager: blocks of particles, then the overflow columns
+        fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
+        n1, na = n1.view(R, n), na.view(R, n)
+    else:  # all at once (the form for torch.compile)
+        main, ov, ov_rows, ov_slot = sp
+        fx, fy, n1, na = pair_block(xs, ys, xs[:P], ys[:P], main, k)
+        ox, oy, o1, oa = pair_block(xs, ys, _take(xs, ov_rows), _take(ys, ov_rows), ov, k)
+        zero = ox.new_zeros(1)
+        fx = fx + _take(torch.cat([ox, zero]), ov_slot)
+        fy = fy + _take(torch.cat([oy, zero]), ov_slot)
+        n1 = (n1 + _take(torch.cat([o1, zero]), ov_slot)).view(R, n)
+        na = (na + _take(torch.cat([oa, zero]), ov_slot)).view(R, n)
+    fpx = -k[6] * fx.view(R, n)  # F_i = sum (eps/sigma)(1/r - 1/sigma)(x_i - x_k)
+    fpy = -k[6] * fy.view(R, n)
+    # wall and the contact-averaged tension
+    rn = torch.sqrt(xx * xx + yy * yy)
+    wall = (k[10] - rn <= k[11]).to(x.dtype)
+    total = n1 * lam_rows[:, 0:1] + (na - n1) * lam_rows[:, 1:2] + wall * lam_rows[:, 2:3]
+    count = na + wall
+    lam = torch.where(count > 0, total / count.clamp(min=1.0), 0.0)
+    wf = -k[12] * torch.clamp(rn - k[10], min=0.0) / rn.clamp(min=1e-30)
+    # bonds: perimeter + tension, F_i = (a_{i+1} + L_i) u_{i+1} - (a_i + L_i) u_i
+    xp = torch.roll(xx, 1, dims=1)
+    yp = torch.roll(yy, 1, dims=1)
+    bx = xx - xp
+    by = yy - yp
+    length = torch.sqrt(bx * bx + by * by)
+    ux = bx / length
+    uy = by / length
+    a = k[0] * (length * k[1] - 1.0)
+    uxn = torch.roll(ux, -1, dims=1)
+    uyn = torch.roll(uy, -1, dims=1)
+    cn = torch.roll(a, -1, dims=1) + lam
+    cs = a + lam
+    # area: F = -(eps_A/A0)(A/A0 - 1) grad A
+    xn = torch.roll(xx, -1, dims=1)
+    yn = torch.roll(yy, -1, dims=1)
+    area = 0.5 * (xx * yn - xn * yy).sum(1, keepdim=True)
+    ga = (-0.5 * k[2]) * (area * k[3] - 1.0)
+    fx_all = fpx + cn * uxn - cs * ux + ga * (yn - yp) + wf * xx
+    fy_all = fpy + cn * uyn - cs * uy + ga * (xp - xn) + wf * yy
+    return torch.stack([fx_all, fy_all], dim=-1)

@@ -2,15 +2,22 @@
 
 ``r_i += dt (v0 n_j + mu F_i)``; ``theta_j += sqrt(2 D_R dt) xi_j``. All particles of a
 ring share its polarity; no translational noise. The noise ``xi`` is drawn by the
-caller (from explicit generators), so this function is deterministic and can be
+caller (from explicit generators), so these functions are deterministic and can be
 compiled with ``torch.compile``.
+
+:func:`euler_maruyama` is the plain form on a padded :class:`PairData` table;
+:func:`fused_step` is the form the :class:`~torchrings.simulation.Simulation` runs, on
+the narrow :class:`~torchrings.forces.StepPairs` table, eagerly or compiled
+(:func:`compiled_step`: one compiled function per process, shared by every simulation).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
-from .forces import Coefficients, PairData, total_force
+from .forces import Coefficients, PairData, step_force, total_force
 
 
 def euler_maruyama(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
@@ -33,3 +40,58 @@ def euler_maruyama(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
     x_new = x + c.dt * (polar[:, None, :] + c.mu * force)
     theta_new = theta + c.noise[system] * xi
     return x_new, theta_new
+
+
+def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
+               reference: torch.Tensor, pairs: tuple[torch.Tensor, ...],
+               lam_rows: torch.Tensor, v0: torch.Tensor, noise: torch.Tensor, k: tuple
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step on the step table; returns ``(x_new, theta_new, d2)``.
+
+    Args:
+        x, theta, xi: positions ``(R, n, 2)``, polarities and normal draws ``(R,)``.
+        reference: positions of the last neighbour-list build ``(R, n, 2)``.
+        pairs: :meth:`torchrings.forces.StepPairs.tensors` (compiled form), or the
+            :class:`~torchrings.forces.StepPairs` prepared for the eager blocks.
+        lam_rows: ``(R, 3)`` tension row of each ring; ``v0``, ``noise``: ``(R,)`` speed
+            and ``sqrt(2 D_R dt)`` of each ring (its replica's).
+        k: :func:`torchrings.forces.step_constants`.
+
+    ``d2`` is the largest squared displacement of ``x_new`` from ``reference`` (0-d), for
+    the rebuild check, computed here so that it costs no extra pass and no sync.
+    """
+    force = step_force(x, pairs, lam_rows, k)
+    polar = torch.stack([torch.cos(theta), torch.sin(theta)], dim=-1) * v0[:, None]
+    x_new = x + k[13] * (polar[:, None, :] + k[14] * force)
+    theta_new = theta + noise * xi
+    d = x_new - reference
+    d2 = (d * d).sum(-1).max()
+    return x_new, theta_new, d2
+
+
+_COMPILED: dict[str, Callable] = {}
+#: Distinct compiled shapes allowed per process (torch's default of 8 is easily reached
+#: by a test session or a sweep creating simulations of many sizes).
+RECOMPILE_LIMIT = 64
+
+
+def compiled_step() -> Callable:
+    """``torch.compile(fused_step, dynamic=False)``, created once per process.
+
+    Every :class:`Simulation` shares it, so a resumed or a second simulation of the same
+    shapes (particles, step-table capacity, dtype, device) reuses the compiled code;
+    a new capacity compiles once more (capacities only grow, with headroom).
+    """
+    fn = _COMPILED.get("step")
+    if fn is None:
+        import torch._dynamo
+
+        cfg = torch._dynamo.config
+        for name in ("recompile_limit", "cache_size_limit"):
+            if hasattr(cfg, name) and getattr(cfg, name) < RECOMPILE_LIMIT:
+                setattr(cfg, name, RECOMPILE_LIMIT)
+        # the table is built in range: no per-gather bounds check in the generated code
+        fn = torch.compile(fused_step, dynamic=False,
+                           options={"assert_indirect_indexing": False})
+        _COMPILED["step"] = fn
+    return fn

@@ -1,22 +1,30 @@
-"""Neighbour search: a sort-based cell list feeding a padded Verlet table.
+"""Neighbour search: a sort-based cell list feeding a Verlet list.
 
-The table has a static shape ``(P, K)`` with sentinel index ``P`` in unused slots
-(as in JAX-MD and HOOMD). It is a *full* list (each pair appears in both rows), so
-forces are gathered row-wise with no scatter: deterministic and free of atomics.
-Rows are sorted by neighbour index, so a table is a pure function of the positions
-it was built from. Building costs O(P) time and memory (particles are processed in
-chunks; the cell grid covers only the occupied box).
+The search (:func:`neighbour_pairs`) sorts the points by cell, so that the three cells of
+one grid row next to a point's cell are one contiguous run of the sorted order; each
+point's candidates are its three runs, enumerated exactly (no padding to the fullest
+cell), filtered by distance and compacted. Time and memory are O(P) (points are
+processed in chunks), never O(P^2); the result is a compact pair list grouped by point.
+
+From it, :func:`radius_table` and :attr:`VerletList.table` give the padded table of static
+shape ``(P, K)`` with sentinel index ``P`` in unused slots (as in JAX-MD and HOOMD), each
+row sorted ascending. It is a *full* list (each pair in both rows), so forces are
+gathered row-wise with no scatter: deterministic and free of atomics. The simulation's
+step uses a narrower table derived from the same pairs (see :mod:`torchrings.forces`,
+``StepPairs``); the padded table is materialised only when asked for.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 
-#: Particles processed per chunk when building (bounds the build's memory).
-BUILD_CHUNK = 1 << 15
+#: Points processed per chunk when building (bounds the build's memory).
+BUILD_CHUNK = 1 << 14
+#: Cells per cutoff length: 2 gives a 5 x 5 stencil of cells of half the cutoff, which
+#: holds about 30% fewer candidates than the 3 x 3 stencil of cells of the cutoff.
+CELLS_PER_CUTOFF = 2
 
 
 def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
@@ -35,6 +43,137 @@ def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: in
     col = system % cols
     row = torch.div(system, cols, rounding_mode="floor")
     return torch.stack([col, row], dim=1).to(positions.dtype) * extent
+
+
+def neighbour_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All ordered pairs ``(i, j)``, ``i != j``, with ``|x_i - x_j| <= cutoff``.
+
+    Args:
+        points: ``(P, 2)`` coordinates.
+        cutoff: pair distance that enters the list.
+        ring_size: if given, points are particles of rings of this size (ring
+            ``i // ring_size``) and bonded neighbours (same ring, adjacent index) are
+            excluded.
+
+    Returns:
+        ``(i, j, d2, group)``: int32 ``i``, ``j``, the squared distance ``d2`` (dtype of
+        ``points``) and a non-decreasing int32 ``group`` (the cell-sorted position of
+        ``i``). Pairs of one ``i`` are contiguous; the order is a pure function of
+        ``points``.
+    """
+    P = points.shape[0]
+    device = points.device
+    pts = points.detach()
+    empty = torch.empty(0, dtype=torch.int32, device=device)
+    if P == 0:
+        return empty, empty, pts.new_empty(0), empty
+    cell = float(cutoff) / CELLS_PER_CUTOFF
+    reach = CELLS_PER_CUTOFF
+    lo = pts.min(dim=0).values
+    cxy = torch.floor((pts - lo) / cell).to(torch.int64)
+    ncx, ncy = (int(v) + 1 for v in cxy.max(dim=0).values.tolist())
+    cid = cxy[:, 0] + ncx * cxy[:, 1]
+    _, order = torch.sort(cid, stable=True)
+    order = order.to(torch.int32)  # int32 pair indices: half the memory of the build
+    counts = torch.bincount(cid, minlength=ncx * ncy)
+    ends = torch.cumsum(counts, 0)
+    starts = ends - counts
+    sx = pts[:, 0].index_select(0, order)  # coordinates in cell order
+    sy = pts[:, 1].index_select(0, order)
+    scx, scy = cxy[:, 0].index_select(0, order), cxy[:, 1].index_select(0, order)
+    left = (scx - reach).clamp_(min=0)
+    right = (scx + reach).clamp_(max=ncx - 1)
+    seg_lo, seg_len = [], []
+    for dy in range(-reach, reach + 1):  # grid rows: each a contiguous run of the order
+        ry = scy + dy
+        inside = (ry >= 0) & (ry < ncy)
+        ry = ry.clamp_(0, ncy - 1) * ncx
+        a = starts.index_select(0, left + ry)
+        seg_lo.append(a)
+        seg_len.append(torch.where(inside, ends.index_select(0, right + ry) - a, 0))
+    seg_lo = torch.stack(seg_lo, dim=1).to(torch.int32)
+    seg_len = torch.stack(seg_len, dim=1)
+    cut2 = cutoff * cutoff
+
+    per_point = seg_len.sum(1)
+    out_i, out_j, out_d = [], [], []
+    for c0 in range(0, P, BUILD_CHUNK):
+        c1 = min(P, c0 + BUILD_CHUNK)
+        lens = seg_len[c0:c1].reshape(-1)
+        csum = torch.cumsum(lens, 0)
+        total = int(csum[-1])
+        owner = torch.repeat_interleave(lens, output_size=total)  # segment of each candidate
+        off = seg_lo[c0:c1].reshape(-1) - (csum - lens).to(torch.int32)
+        cand = torch.arange(total, device=device, dtype=torch.int32).add_(
+            off.index_select(0, owner))
+        me = torch.repeat_interleave(torch.arange(c0, c1, device=device, dtype=torch.int32),
+                                     per_point[c0:c1], output_size=total)
+        dx = sx.index_select(0, cand).sub_(sx.index_select(0, me))
+        dy_ = sy.index_select(0, cand).sub_(sy.index_select(0, me))
+        r2 = dx.mul_(dx).addcmul_(dy_, dy_)
+        keep = (r2 <= cut2).nonzero().squeeze(1)
+        out_i.append(me.index_select(0, keep))
+        out_j.append(cand.index_select(0, keep))
+        out_d.append(r2.index_select(0, keep))
+    me = torch.cat(out_i) if len(out_i) > 1 else out_i[0]
+    cand = torch.cat(out_j) if len(out_j) > 1 else out_j[0]
+    d2 = torch.cat(out_d) if len(out_d) > 1 else out_d[0]
+    i, j = order.index_select(0, me), order.index_select(0, cand)
+    keep = me != cand
+    del cand
+    if ring_size is not None:
+        prev, nxt = _bonded(P, ring_size, device)
+        keep &= (j != prev.index_select(0, i)) & (j != nxt.index_select(0, i))
+    keep = keep.nonzero().squeeze(1)
+    i, j = i.index_select(0, keep), j.index_select(0, keep)
+    d2, me = d2.index_select(0, keep), me.index_select(0, keep)
+    return i, j, d2, me
+
+
+_BONDED: dict = {}
+
+
+def _bonded(P: int, n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of the previous and next particle of each particle of rings of ``n``."""
+    key = (P, n, str(device))
+    if key not in _BONDED:
+        if len(_BONDED) > 8:
+            _BONDED.clear()
+        k = torch.arange(P, device=device)
+        base = k - torch.remainder(k, n)
+        _BONDED[key] = ((base + torch.remainder(k - 1 - base, n)).to(torch.int32),
+                        (base + torch.remainder(k + 1 - base, n)).to(torch.int32))
+    return _BONDED[key]
+
+
+def ring_of(P: int, n: int, device: torch.device) -> torch.Tensor:
+    """Ring index ``k // n`` of each of ``P`` particles (cached)."""
+    key = (P, n, str(device), "ring")
+    if key not in _BONDED:
+        if len(_BONDED) > 8:
+            _BONDED.clear()
+        _BONDED[key] = torch.div(torch.arange(P, device=device, dtype=torch.int32), n,
+                                 rounding_mode="floor")
+    return _BONDED[key]
+
+
+def _row_ranks(group: torch.Tensor, P: int) -> torch.Tensor:
+    """Rank of each pair within its (contiguous) group."""
+    per = torch.bincount(group, minlength=P)
+    first = torch.cumsum(per, 0) - per
+    return torch.arange(group.shape[0], device=group.device) - first[group]
+
+
+def pairs_to_table(i: torch.Tensor, j: torch.Tensor, P: int, width: int,
+                   rank: torch.Tensor | None = None, group: torch.Tensor | None = None
+                   ) -> torch.Tensor:
+    """The padded ``(P, width)`` int64 table (rows ascending, sentinel ``P``) of pairs."""
+    if rank is None:
+        rank = _row_ranks(group, P)
+    table = torch.full((P, max(width, 1)), P, dtype=torch.int64, device=i.device)
+    table.view(-1).index_put_((i.to(torch.int64) * table.shape[1] + rank,), j.to(torch.int64))
+    return torch.sort(table, dim=1).values
 
 
 def radius_table(points: torch.Tensor, cutoff: float, capacity: int = 0,
@@ -56,62 +195,13 @@ def radius_table(points: torch.Tensor, cutoff: float, capacity: int = 0,
         ``max_count`` the largest number of neighbours of any point.
     """
     P = points.shape[0]
-    device = points.device
-    pts = points.detach()
     if P == 0:
-        return torch.empty(0, max(capacity, 1), dtype=torch.int64, device=device), 0
-    cell = float(cutoff)
-    lo = pts.min(dim=0).values
-    span = pts.max(dim=0).values - lo
-    ncx, ncy = (int(v) for v in (torch.floor(span / cell).long() + 1).tolist())
-    cxy = torch.floor((pts - lo) / cell).long()
-    cx = cxy[:, 0].clamp_(0, ncx - 1)
-    cy = cxy[:, 1].clamp_(0, ncy - 1)
-    cid = cx + ncx * cy
-    order = torch.argsort(cid, stable=True)
-    counts = torch.bincount(cid, minlength=ncx * ncy)
-    starts = torch.cumsum(counts, 0) - counts
-    C = int(counts.max())
-    slot = torch.arange(C, device=device)
-    cut2 = cutoff * cutoff
-    offsets = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-
-    rows: list[torch.Tensor] = []
-    max_count = 0
-    for c0 in range(0, P, BUILD_CHUNK):
-        sl = slice(c0, min(P, c0 + BUILD_CHUNK))
-        me = torch.arange(sl.start, sl.stop, device=device)
-        cands, masks = [], []
-        for dx, dy in offsets:
-            nx, ny = cx[sl] + dx, cy[sl] + dy
-            inside = (nx >= 0) & (nx < ncx) & (ny >= 0) & (ny < ncy)
-            ncid = (nx.clamp(0, ncx - 1) + ncx * ny.clamp(0, ncy - 1))
-            cnt = torch.where(inside, counts[ncid], 0)
-            pos = (starts[ncid][:, None] + slot[None, :]).clamp_(max=P - 1)
-            cand = order[pos]
-            ok = slot[None, :] < cnt[:, None]
-            cands.append(cand)
-            masks.append(ok)
-        cand = torch.cat(cands, dim=1)
-        ok = torch.cat(masks, dim=1)
-        d = pts[cand] - pts[sl][:, None, :]
-        ok &= (d * d).sum(-1) <= cut2
-        ok &= cand != me[:, None]
-        if ring_size is not None:
-            same = torch.div(cand, ring_size, rounding_mode="floor") == \
-                torch.div(me, ring_size, rounding_mode="floor")[:, None]
-            gap = torch.remainder(cand - me[:, None], ring_size)
-            ok &= ~(same & ((gap == 1) | (gap == ring_size - 1)))
-        key = torch.where(ok, cand, P)
-        key = torch.sort(key, dim=1).values
-        cnt = int(ok.sum(1).max()) if ok.numel() else 0
-        max_count = max(max_count, cnt)
-        rows.append(key)
-    width = max(capacity, max_count, 1)
-    table = torch.full((P, width), P, dtype=torch.int64, device=device)
-    for c0, key in zip(range(0, P, BUILD_CHUNK), rows):
-        w = min(width, key.shape[1])
-        table[c0:c0 + key.shape[0], :w] = key[:, :w]
+        return torch.empty(0, max(capacity, 1), dtype=torch.int64,
+                           device=points.device), 0
+    i, j, _, group = neighbour_pairs(points, cutoff, ring_size)
+    count = torch.bincount(i, minlength=P)
+    max_count = int(count.max()) if i.numel() else 0
+    table = pairs_to_table(i, j, P, max(capacity, max_count, 1), group=group)
     return table, max_count
 
 
@@ -136,13 +226,12 @@ def table_sets(table: torch.Tensor) -> list[set[int]]:
     return [set(v for v in row.tolist() if v < P) for row in table.cpu()]
 
 
-@dataclass
 class VerletList:
     """A Verlet list with a skin over the particles of a :class:`RingState`.
 
     Holds the pairs within ``cutoff + skin`` at the last build; it is rebuilt when
     some particle has moved more than ``skin / 2`` since then. ``capacity`` (the row
-    width K) only grows, so compiled code sees few distinct shapes.
+    width K of :attr:`table`) only grows, so that shapes change rarely.
 
     Attributes:
         cutoff: interaction range (``max(sigma, l_adh, l_Lambda)``).
@@ -150,25 +239,45 @@ class VerletList:
         ring_size: particles per ring (for the bonded exclusion).
         capacity: current row width K (grown with ``growth`` headroom on overflow).
         growth: factor of headroom given when the capacity grows.
+        reference: the ``(R, n, 2)`` positions of the last build.
+        pair_i, pair_j, pair_d2, pair_group: the compact pair list of the last build
+            (see :func:`neighbour_pairs`); ``counts`` the neighbours of each particle.
+        n_builds, n_grows: builds so far, capacity growths so far.
     """
 
-    cutoff: float
-    skin: float
-    ring_size: int
-    capacity: int = 0
-    growth: float = 1.25
-    table: torch.Tensor | None = None
-    reference: torch.Tensor | None = None
-    n_builds: int = 0
-    n_grows: int = 0
+    def __init__(self, cutoff: float, skin: float, ring_size: int, capacity: int = 0,
+                 growth: float = 1.25) -> None:
+        if not skin > 0:
+            raise ValueError(f"skin = {skin} is invalid: allowed range is skin > 0")
+        self.cutoff = float(cutoff)
+        self.skin = float(skin)
+        self.ring_size = int(ring_size)
+        self.capacity = int(capacity)
+        self.growth = float(growth)
+        self.reference: torch.Tensor | None = None
+        self.n_builds = 0
+        self.n_grows = 0
+        self.n_particles = 0
+        self.pair_i = self.pair_j = self.pair_d2 = self.pair_group = None
+        self.counts: torch.Tensor | None = None
+        self._table: torch.Tensor | None = None
 
-    def __post_init__(self) -> None:
-        if not self.skin > 0:
-            raise ValueError(f"skin = {self.skin} is invalid: allowed range is skin > 0")
+    def __repr__(self) -> str:
+        return (f"VerletList(cutoff={self.cutoff}, skin={self.skin}, ring_size="
+                f"{self.ring_size}, capacity={self.capacity}, n_builds={self.n_builds})")
 
     @property
     def radius(self) -> float:
         return self.cutoff + self.skin
+
+    @property
+    def table(self) -> torch.Tensor | None:
+        """The padded ``(P, capacity)`` int64 table of the last build (rows ascending,
+        sentinel ``P``); made on first access after a build."""
+        if self._table is None and self.pair_i is not None:
+            self._table = pairs_to_table(self.pair_i, self.pair_j, self.n_particles,
+                                         self.capacity, group=self.pair_group)
+        return self._table
 
     def build(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int) -> None:
         """Rebuild from ``(R, n, 2)`` positions (replicas placed apart)."""
@@ -176,15 +285,24 @@ class VerletList:
         pts = positions.detach()
         if n_systems > 1:
             pts = pts + replica_offsets(pts, system, n_systems, 4.0 * self.radius)[:, None, :]
-        table, max_count = radius_table(pts.reshape(R * n, 2), self.radius, self.capacity,
-                                        ring_size=n)
+        P = R * n
+        self.pair_i = self.pair_j = self.pair_d2 = self.pair_group = None  # free first
+        self._table = None
+        if not bool(torch.isfinite(pts).all()):
+            raise ValueError("positions are not finite (NaN or inf): the system blew up "
+                             "(is dt too large for the stiffness?)")
+        i, j, d2, group = neighbour_pairs(pts.reshape(P, 2), self.radius, ring_size=n)
+        counts = torch.bincount(i, minlength=P)
+        max_count = int(counts.max()) if i.numel() else 0
         if max_count > self.capacity:
             if self.capacity:
                 self.n_grows += 1
             self.capacity = max(max_count, int(math.ceil(max_count * self.growth)))
-            pad = self.capacity - table.shape[1]
-            table = torch.nn.functional.pad(table, (0, pad), value=R * n)
-        self.table = table
+        self.capacity = max(self.capacity, 1)
+        self.pair_i, self.pair_j, self.pair_d2, self.pair_group = i, j, d2, group
+        self.counts = counts
+        self.n_particles = P
+        self._table = None
         self.reference = positions.detach().clone()
         self.n_builds += 1
 
@@ -194,7 +312,7 @@ class VerletList:
 
     def needs_rebuild(self, positions: torch.Tensor) -> bool:
         """True when the list is missing or some particle moved more than skin/2."""
-        if self.table is None or self.reference is None:
+        if self.pair_i is None or self.reference is None:
             return True
         if self.reference.shape != positions.shape:
             return True

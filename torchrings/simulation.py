@@ -7,14 +7,29 @@ from dataclasses import replace
 
 import torch
 
-from .forces import PairData, as_param_list, coefficients, pair_data
-from .integrate import euler_maruyama
+from .forces import (
+    EAGER_BLOCK,
+    PairData,
+    StepPairs,
+    as_param_list,
+    coefficients,
+    pair_data,
+    step_constants,
+    step_pairs,
+)
+from .integrate import compiled_step, fused_step
 from .neighbors import VerletList
 from .params import ModelParams
 from .state import RingState
 
+#: With ``check_every > 1``: factor on the last seen per-step displacement when planning
+#: the next check (the list must last until then).
+SPEED_MARGIN = 1.5
 #: Default Verlet skin (sigma units): a tradeoff of list width against rebuild rate.
-DEFAULT_SKIN = 0.4
+#: Measured (benchmarks/RESULTS.md, 10^4 rings, dense, Lambda = 10): the fastest particles
+#: move ~0.17 sigma a step, so at skin 0.4 the list is rebuilt every ~6 steps, at 1.0
+#: every ~20; 1.0 gave the fastest compiled step and an equal eager one.
+DEFAULT_SKIN = 1.0
 
 
 class Simulation:
@@ -31,11 +46,15 @@ class Simulation:
         seed: noise seed (int, or one per replica).
         skin: Verlet skin in sigma; the list is rebuilt when a particle has moved more
             than ``skin/2`` since the last build.
-        check_every: test the rebuild criterion every this many steps (1 is exact; on
-            CUDA a larger value avoids a host sync per step, and the skin must then
-            cover that many steps of motion: a violation is detected and raised).
+        check_every: test the rebuild criterion at most every this many steps (1:
+            every step). On CUDA a larger value avoids a host sync per step: the
+            displacements are then tracked on the device, the next check is planned from
+            the last seen speed so that no particle leaves skin/2 unnoticed, and if one
+            did anyway a ``RuntimeError`` is raised (never a silently missed pair). The
+            skin must cover several steps of motion for this to pay.
         compile: run the step through ``torch.compile`` (static shapes: one compile per
-            neighbour-list capacity).
+            step-table capacity, which only grows; the compiled function is shared by
+            every simulation of the process, so a resumed run does not compile again).
     """
 
     def __init__(self, params: ModelParams | Sequence[ModelParams], state: RingState,
@@ -60,52 +79,129 @@ class Simulation:
             raise ValueError(f"got {len(seeds)} seeds for {state.n_systems} replicas")
         self.seeds = seeds
         self.generators = [torch.Generator(device=state.device).manual_seed(s) for s in seeds]
-        self.pairs: PairData | None = None
         self.compiled = bool(compile)
-        self._step_fn: Callable = euler_maruyama
-        if compile:
-            self._step_fn = torch.compile(euler_maruyama, dynamic=False)
+        self._step_fn: Callable = compiled_step() if compile else fused_step
+        self._block = 0 if compile else EAGER_BLOCK
+        self._k = step_constants(self.coeffs)
+        self._ring_constants()
+        self.step_pairs: StepPairs | None = None
+        self._step_capacity: tuple[int, int, int] | None = None
+        self._pairs: PairData | None = None
+        self._disp2: torch.Tensor | None = None
+        self._disp_for: torch.Tensor | None = None
         self._since_check = 0
+        self._dmax2: torch.Tensor | None = None  # interval maxima, check_every > 1
+        self._vmax2: torch.Tensor | None = None
+        self._speed = 0.0
+        self._next_check = 1
+
+    def _ring_constants(self) -> None:
+        """Per-ring tension row, speed and noise amplitude (from types and replicas)."""
+        sysr, typ = self.state.system, self.state.types
+        self._lam_rows = self.coeffs.tension[sysr, typ - 1].contiguous()  # (R, 3)
+        self._v0 = self.coeffs.v0[sysr].contiguous()
+        self._noise_r = self.coeffs.noise[sysr].contiguous()
 
     # ------------------------------------------------------------------ neighbours
+    @property
+    def pairs(self) -> PairData | None:
+        """The padded neighbour table of the last build with its flags (for the public
+        force and energy functions, e.g. ``energy_terms(sim.state, params, sim.pairs)``)."""
+        if self._pairs is None and self.step_pairs is not None:
+            self._pairs = pair_data(self.nlist.table, self.state.types, self.state.n_per_ring)
+        return self._pairs
+
     def rebuild_neighbours(self) -> None:
         """Rebuild the Verlet list now (also done automatically when needed)."""
         s = self.state
-        self.nlist.build(s.positions, s.system, s.n_systems)
-        self.pairs = pair_data(self.nlist.table, s.types, s.n_per_ring)
+        nl = self.nlist
+        self.step_pairs = self._pairs = None  # free the old tables before the build
+        nl.build(s.positions, s.system, s.n_systems)
+        self.step_pairs = step_pairs(
+            nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles, s.n_per_ring,
+            s.types, self.params.sigma + nl.skin, self._step_capacity)
+        self._step_capacity = self.step_pairs.capacity
+        if not self.compiled:
+            self.step_pairs.prepare_eager(self._block, self.coeffs.eps_adh, s.dtype)
+        self._pairs = None
+        self._disp2 = None
+        self._dmax2 = self._vmax2 = None
+
+    def _displacement(self) -> float:
+        x = self.state.positions
+        if self._disp2 is not None and self._disp_for is x:
+            return float(self._disp2) ** 0.5
+        return float(self.nlist.max_displacement(x))
 
     def _maybe_rebuild(self) -> None:
-        if self.pairs is None:
+        if self.step_pairs is None or self.nlist.reference is None or \
+                self.nlist.reference.shape != self.state.positions.shape:
             self.rebuild_neighbours()
             self._since_check = 0
+            self._next_check = self._safe_steps(0.0)
             return
         self._since_check += 1
-        if self._since_check >= self.check_every:
-            self._since_check = 0
-            disp = float(self.nlist.max_displacement(self.state.positions))
-            if self.check_every > 1 and disp > self.nlist.skin:
-                raise RuntimeError(
-                    f"a particle moved {disp:.3f} > skin = {self.nlist.skin} within "
-                    f"check_every = {self.check_every} steps: pairs may have been missed; "
-                    "use a larger skin or a smaller check_every")
-            if disp > 0.5 * self.nlist.skin:
+        if self._since_check < self._next_check:
+            return
+        self._since_check = 0
+        half = 0.5 * self.nlist.skin
+        if self.check_every == 1:
+            if self._displacement() > half:
                 self.rebuild_neighbours()
+            return
+        # sparse checks: every step since the last check must have kept within skin/2
+        worst = float(self._dmax2) ** 0.5 if self._dmax2 is not None else 0.0
+        speed = float(self._vmax2) ** 0.5 if self._vmax2 is not None else 0.0
+        self._dmax2 = self._vmax2 = None
+        disp = self._displacement()
+        if max(worst, disp) > half:
+            raise RuntimeError(
+                f"a particle moved {max(worst, disp):.3f} > skin/2 = {half} from the list "
+                f"positions between two checks (check_every = {self.check_every}): pairs may "
+                "have been missed; use a larger skin or a smaller check_every")
+        self._speed = speed
+        if disp + SPEED_MARGIN * speed > half:  # the next step might leave the skin
+            self.rebuild_neighbours()
+            disp = 0.0
+        self._next_check = self._safe_steps(disp)
+
+    def _safe_steps(self, disp: float) -> int:
+        """Steps until the next check: at most ``check_every``, and few enough that at the
+        last seen speed (with margin) no particle leaves skin/2 before it."""
+        if self.check_every == 1:
+            return 1
+        if self._speed <= 0.0:
+            return 1 if self.nlist.n_builds <= 1 else self.check_every
+        room = (0.5 * self.nlist.skin - disp) / (SPEED_MARGIN * self._speed)
+        return max(1, min(self.check_every, int(room)))
 
     # ------------------------------------------------------------------ stepping
     def _noise(self) -> torch.Tensor:
+        """One standard normal draw per ring from its replica's generator.
+
+        Drawn in float64 and then cast, so that float32 and float64 runs of the same seed
+        see the same noise (to float32 rounding).
+        """
         s = self.state
         n = s.rings_per_system
-        draws = [torch.randn(n, generator=g, device=s.device, dtype=s.dtype)
+        draws = [torch.randn(n, generator=g, device=s.device, dtype=torch.float64)
                  for g in self.generators]
-        return draws[0] if len(draws) == 1 else torch.cat(draws)
+        xi = draws[0] if len(draws) == 1 else torch.cat(draws)
+        return xi if s.dtype == torch.float64 else xi.to(s.dtype)
 
     def step(self) -> None:
         """Advance one Euler-Maruyama step."""
         self._maybe_rebuild()
         s = self.state
-        p = self.pairs
-        x, theta = self._step_fn(s.positions, s.theta, self._noise(), s.types, s.system,
-                                 p.table, p.other, p.nbr_type1, self.coeffs)
+        sp = self.step_pairs.tensors() if self.compiled else self.step_pairs
+        x, theta, d2 = self._step_fn(s.positions, s.theta, self._noise(), self.nlist.reference,
+                                     sp, self._lam_rows, self._v0, self._noise_r, self._k)
+        self._disp2, self._disp_for = d2, x
+        if self.check_every > 1:  # device-side maxima over the interval: no sync here
+            dx = x - s.positions
+            v2 = (dx * dx).sum(-1).max()
+            self._dmax2 = d2 if self._dmax2 is None else torch.maximum(self._dmax2, d2)
+            self._vmax2 = v2 if self._vmax2 is None else torch.maximum(self._vmax2, v2)
         self.state = replace(s, positions=x, theta=theta, step=s.step + 1)
 
     def run(self, steps: int, callback: Callable[[Simulation], None] | None = None,
@@ -138,8 +234,11 @@ class Simulation:
             "generators": [g.get_state() for g in self.generators],
             "seeds": list(self.seeds),
             "neighbours": {"skin": self.nlist.skin, "check_every": self.check_every,
+                           "step_capacity": list(self._step_capacity),
                            **self.nlist.bookkeeping()},
             "since_check": self._since_check,
+            "next_check": self._next_check,
+            "speed": self._speed,
         }
 
     def load_state_dict(self, d: dict[str, object]) -> None:
@@ -149,6 +248,7 @@ class Simulation:
             raise ValueError(f"checkpoint positions {tuple(st.positions.shape)} do not match "
                              f"this simulation's {tuple(self.state.positions.shape)}")
         self.state = st.to(self.state.device, self.state.dtype)
+        self._ring_constants()
         for g, gs in zip(self.generators, d["generators"], strict=True):
             g.set_state(gs)
         self.seeds = list(d["seeds"])
@@ -159,4 +259,8 @@ class Simulation:
         self.nlist.n_grows = int(nb["n_grows"])
         self.check_every = int(nb["check_every"])
         self._since_check = int(d["since_check"])
+        self._next_check = int(d.get("next_check", 1))
+        self._speed = float(d.get("speed", 0.0))
+        cap = nb.get("step_capacity")
+        self._step_capacity = tuple(int(v) for v in cap) if cap is not None else None
         self.rebuild_neighbours()

@@ -1,0 +1,146 @@
+"""The fast paths of the step: the narrow step table, the compiled step, batched replicas
+and their checkpoints. No timing here (that is ``python -m torchrings.bench``)."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+import torch
+
+import torchrings as tr
+from torchrings import ModelParams
+from torchrings.forces import step_force, step_pairs
+
+
+def _sim(params, state, **kw):
+    return tr.Simulation(params, state, **kw)
+
+
+def test_step_force_equals_public_forces_with_overflow():
+    """The step's table (narrow main part + overflow columns, same-ring pairs beyond
+    sigma + skin dropped) gives the same total force as ``tr.forces`` on the padded
+    table, also when most neighbours sit in the overflow columns (K0 forced to 1)."""
+    p = ModelParams(N=60, Lambda=10.0)
+    sim = _sim(p, tr.init_state(p, seed=3), seed=3)
+    sim.run(40)  # a deformed, dense configuration
+    s = sim.state
+    sim.rebuild_neighbours()
+    want = tr.forces(s, p)
+    nl = sim.nlist
+    for cap in (None, (1, 1, 16)):
+        sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
+                        p.n, s.types, p.sigma + nl.skin, cap, adapt=False)
+        if cap is not None:
+            assert sp.capacity[0] == 1 and sp.capacity[2] > 16  # overflow really used
+        for block in (0, 7, 256):
+            arg = sp.tensors() if block == 0 else sp.prepare_eager(block, p.eps_adh, s.dtype)
+            got = step_force(s.positions, arg, sim._lam_rows, sim._k)
+            assert float((got - want).abs().max()) < 1e-12 * float(want.abs().max())
+
+
+def test_step_capacity_only_grows_and_resumes():
+    p = ModelParams(N=40)
+    sim = _sim(p, tr.init_state(p, seed=0), seed=0)
+    sim.run(5)
+    cap0 = sim.step_pairs.capacity
+    d = sim.state_dict()
+    d["state"]["positions"] = d["state"]["positions"] * 0.8  # compressed: more neighbours
+    sim.load_state_dict(d)
+    cap1 = sim.step_pairs.capacity
+    # K0 only grows; between changes of K0 the overflow shape only grows
+    assert cap1[0] > cap0[0] or (cap1[1] >= cap0[1] and cap1[2] >= cap0[2])
+    assert cap1 != cap0
+    d = sim.state_dict()
+    other = _sim(p, tr.init_state(p, seed=5), seed=1)
+    other.load_state_dict(torch.load(_roundtrip(d), weights_only=True))
+    assert other.step_pairs.capacity == sim.step_pairs.capacity
+
+
+def _roundtrip(d) -> io.BytesIO:
+    buf = io.BytesIO()
+    torch.save(d, buf)
+    buf.seek(0)
+    return buf
+
+
+def test_batched_replicas_equal_single_runs_per_replica_params():
+    """Replicas with their own Pe and Lambda, run together, equal each system run alone
+    with the same seed (float64; only the summation order of padded rows differs)."""
+    plist = [ModelParams(N=25, Pe=pe, Lambda=lam) for pe, lam in ((0.4, 10.0), (1.0, 0.1),
+                                                                  (0.2, 1.0), (0.6, 10.0))]
+    B = len(plist)
+    batch = tr.init_state(plist[0], seed=7, replicas=B)
+    sim = _sim(plist, batch, seed=30)
+    sim.run(80)
+    for b, p in enumerate(plist):
+        one = _sim(p, tr.init_state(p, seed=7 + b), seed=30 + b)
+        one.run(80)
+        rep = sim.state.replica(b)
+        assert torch.equal(rep.theta, one.state.theta)
+        assert float((rep.positions - one.state.positions).abs().max()) < 1e-9
+
+
+def test_batched_checkpoint_continuation_bitwise():
+    p = ModelParams(N=30, Lambda=10.0)
+    B = 3
+    a = _sim(p, tr.init_state(p, seed=1, replicas=B), seed=4)
+    a.run(45)
+    buf = _roundtrip(a.state_dict())
+    a.run(75)
+    b = _sim(p, tr.init_state(p, seed=9, replicas=B), seed=0)  # different everything
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    b.run(75)
+    assert b.state.step == a.state.step == 120
+    assert torch.equal(a.state.positions, b.state.positions)
+    assert torch.equal(a.state.theta, b.state.theta)
+    assert a.nlist.n_builds >= 5  # the continuation crossed several rebuilds
+
+
+def test_sparse_checks_follow_the_dense_run():
+    """``check_every > 1`` (the CUDA setting: one host sync per check) gives the same
+    trajectory as checking every step up to the rebuild times: same physics, and it
+    never lets a particle leave skin/2 unnoticed."""
+    p = ModelParams(N=30, Lambda=10.0, Pe=0.2)
+    s = tr.init_state(p, seed=2)
+    dense = _sim(p, s, seed=5, skin=1.0)
+    sparse = _sim(p, s, seed=5, skin=1.0, check_every=4)
+    for _ in range(60):
+        sparse.step()
+        dense.step()
+        disp = float(sparse.nlist.max_displacement(sparse.state.positions))
+        assert disp <= 0.5 * sparse.nlist.skin + 1e-12
+    diff = float((dense.state.positions - sparse.state.positions).abs().max())
+    assert diff < 1e-9
+
+
+def _compiled_available() -> bool:
+    try:
+        import torch._inductor  # noqa: F401
+    except Exception:  # pragma: no cover
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _compiled_available(), reason="torch.compile unavailable")
+def test_compiled_equals_eager_and_compiles_once_per_shape():
+    from torch._dynamo.utils import counters
+
+    p = ModelParams(N=40, Lambda=10.0)
+    s = tr.init_state(p, seed=6)
+    eager = _sim(p, s, seed=2)
+    comp = _sim(p, s, seed=2, compile=True)
+    for _ in range(25):
+        eager.step()
+        comp.step()
+    diff = float((eager.state.positions - comp.state.positions).abs().max())
+    assert diff < 1e-9, diff  # float64: fused arithmetic differs only in rounding
+    assert torch.equal(eager.state.theta, comp.state.theta)
+    # a resumed simulation in the same process reuses the compiled code
+    graphs = counters["stats"]["unique_graphs"]
+    again = _sim(p, tr.init_state(p, seed=1), seed=0, compile=True)
+    again.load_state_dict(torch.load(_roundtrip(comp.state_dict()), weights_only=True))
+    comp.run(10)
+    again.run(10)
+    assert counters["stats"]["unique_graphs"] == graphs
+    assert torch.equal(comp.state.positions, again.state.positions)
