@@ -11,8 +11,10 @@ intervals, the device and the performance knobs are not part of it.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import typing
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,33 +31,10 @@ NON_IDENTITY_KEYS = (
 
 
 @dataclass
-class RunConfig:
-    """Every key of ``python -m torchrings.run`` (see README, "Configuration reference")."""
+class JobConfig:
+    """The keys of ``python -m torchrings.run`` beyond the physics (README,
+    "Configuration reference")."""
 
-    # --- physics (MODEL.md names; None = the MODEL.md ratio to eps_P)
-    N: int = 300
-    n: int = 10
-    f: float = 0.3
-    Pe: float = 0.4
-    Lambda: float = 10.0
-    Lambda_bar: float = 1.0
-    eps_P: float = 10.0
-    eps_A: float | None = None
-    eps_c: float | None = None
-    eps_adh: float | None = None
-    F_w: float | None = None
-    l0: float = 1.0
-    sigma: float = 1.0
-    l_adh: float = 1.5
-    l_Lambda: float = 1.5
-    phi: float = 0.895
-    p0: float = 4.0
-    dt: float = 0.01
-    D_R: float = 1.0
-    mu: float = 1.0
-    Lambda_1M_ratio: float = 12.0
-    Lambda_2M_ratio: float = 0.0
-    wall_form: str = "sigma"
     # --- the job
     seed: int = 0
     init: str = "mixed"
@@ -81,6 +60,23 @@ class RunConfig:
     out: str = "outputs"
 
 
+#: The runner's defaults where they differ from ModelParams': a small, fast default job.
+RUN_DEFAULTS = {"N": 300, "Lambda": 10.0}
+
+
+def _physics_fields() -> list[tuple[str, Any, Any]]:
+    hints = typing.get_type_hints(ModelParams)
+    out = []
+    for f in dataclasses.fields(ModelParams):
+        kind = str if f.name == "wall_form" else hints[f.name]  # Literal -> str for OmegaConf
+        out.append((f.name, kind, dataclasses.field(default=RUN_DEFAULTS.get(f.name, f.default))))
+    return out
+
+
+#: Every key of the runner: the physics (MODEL.md names and ModelParams' defaults, None =
+#: the MODEL.md ratio to eps_P, except ``RUN_DEFAULTS``), then :class:`JobConfig`.
+RunConfig = dataclasses.make_dataclass("RunConfig", _physics_fields(), bases=(JobConfig,))
+RunConfig.__doc__ = "Every key of ``python -m torchrings.run`` (README, configuration reference)."
 PHYSICS_KEYS = tuple(ModelParams.field_names())
 RESUME_MODES = ("auto", "never", "must")
 
