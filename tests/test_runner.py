@@ -174,6 +174,6 @@ def test_sigterm_writes_checkpoint_and_resumes(tmp_path: Path) -> None:
     assert proc.returncode == 128 + signal.SIGTERM, out
     assert "SIGTERM" in out
     steps = [s for s, _ in list_checkpoints(job / "checkpoints")]
-    assert len(steps) == 1 and 0 < steps[0] < 2000
+    assert len(steps) == 1 and 0 <= steps[0] < 2000
     traj = read_trajectory(job)
     assert traj.observables["gamma"]["step"][-1] <= steps[0]

@@ -196,6 +196,19 @@ class Job:
 
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, float]:
+        """Run the job. The stop signals are caught from the very start, so a signal that
+        arrives while the job sets up is acted on (checkpoint, exit) before the first step."""
+        old = {s: signal.signal(s, self._signal) for s in STOP_SIGNALS}
+        self.tb: TBLogger | None = None
+        try:
+            return self._run(old)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            if self.tb is not None:
+                self.tb.close()
+
+    def _run(self, old: dict[int, Any]) -> dict[str, float]:
         cfg = self.cfg
         torch.set_num_threads(self.threads())
         ckpt = self._load()
@@ -225,25 +238,19 @@ class Job:
             self.tb.hparams({k: v for k, v in self.identity.items()
                              if v is not None and not isinstance(v, list)}, list(METRICS))
             self._record(sim, 0, None)
-        old = {s: signal.signal(s, self._signal) for s in STOP_SIGNALS}
         progress = Progress(start, self.total_steps, self.dt, cfg["progress_every"])
-        try:
-            while sim.state.step < self.total_steps:
-                if self.stop_signal is not None:
-                    self._on_signal(sim, old)
-                sim.step()
-                step = sim.state.step
-                self._record(sim, step, progress)
-                if step % self.every["checkpoint_every"] == 0 or step == self.total_steps:
-                    self._checkpoint(sim)
-                progress.update(step)
-            progress.close(sim.state.step)
-            self.tb.scalars(sim.state.step, {m: self.last.get(m.split("/", 1)[1], math.nan)
-                                             for m in METRICS})
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            self.tb.close()
+        while sim.state.step < self.total_steps:
+            if self.stop_signal is not None:
+                self._on_signal(sim, old)
+            sim.step()
+            step = sim.state.step
+            self._record(sim, step, progress)
+            if step % self.every["checkpoint_every"] == 0 or step == self.total_steps:
+                self._checkpoint(sim)
+            progress.update(step)
+        progress.close(sim.state.step)
+        self.tb.scalars(sim.state.step, {m: self.last.get(m.split("/", 1)[1], math.nan)
+                                         for m in METRICS})
         return self.last
 
     def _on_signal(self, sim: Simulation, old: dict[int, Any]) -> None:
