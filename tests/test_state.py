@@ -171,3 +171,15 @@ def test_public_api_names():
     for name in ("ModelParams", "RingState", "Simulation", "init_state", "force_terms",
                  "forces", "energy_terms", "tension_contacts", "stack_replicas"):
         assert hasattr(tr, name), name
+
+
+@pytest.mark.parametrize("N", [10_000, 100_000])
+def test_hex_sites_fill_the_arena_at_large_N(N: int) -> None:
+    """The N nearest sites all lie inside the arena (a too-small index range once put
+    the outer rings of 10^4 rings at 198.7 > R0 = 190.25)."""
+    from torchrings.state import hex_sites, lattice_spacing
+
+    p = ModelParams(N=N)
+    r = np.hypot(*hex_sites(p).T)
+    assert r.max() < p.R0 + 0.5 * lattice_spacing(p)  # the N-th site lies at about R0
+    assert r.max() > p.R0 - 2 * lattice_spacing(p)

@@ -137,7 +137,9 @@ def hex_sites(params: ModelParams) -> np.ndarray:
     Ties in distance are broken by angle so that the set is deterministic.
     """
     a = lattice_spacing(params)
-    m = int(math.ceil(params.R0 / a)) + 3
+    # the index range |i|, |j| <= m is a rhombus whose inscribed circle has radius
+    # m a sqrt(3)/2: it must contain the disk of radius R0 (and a margin)
+    m = int(math.ceil(2.0 * params.R0 / (math.sqrt(3.0) * a))) + 3
     i, j = np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1), indexing="ij")
     x = a * (i + 0.5 * j)
     y = a * (math.sqrt(3.0) / 2.0) * j
