@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 
 import numpy as np
 import pytest
@@ -191,3 +192,13 @@ def dense_state(dense_params) -> RingState:
 @pytest.fixture(scope="session")
 def dense_state_2(dense_params) -> RingState:
     return dense_config(dense_params, seed=1, noise=0.2, push_out=0.8, dent_every=3)
+
+
+def wait_for(cond, timeout: float) -> bool:
+    """Poll ``cond()`` every 20 ms until it is true (True) or ``timeout`` s pass (False)."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False

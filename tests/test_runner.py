@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import wait_for
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
@@ -76,15 +77,6 @@ def test_multirun_two_jobs_write_tensorboard_and_h5md(tmp_path: Path) -> None:
         assert float(traj.parameters["Pe"]) == float(name.split(",")[1].split("=")[1])
 
 
-def _wait_for(cond, timeout: float) -> bool:
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def test_kill9_then_resume_is_bitwise_equal(tmp_path: Path) -> None:
     args = [*SMALL, "t_max=6"]
     run([*args, f"out={tmp_path / 'a'}"], cwd=tmp_path)
@@ -95,7 +87,7 @@ def test_kill9_then_resume_is_bitwise_equal(tmp_path: Path) -> None:
     job_b = tmp_path / "b" / DEFAULT_JOB
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    assert _wait_for(lambda: len(list_checkpoints(job_b / "checkpoints")) >= 1, 120)
+    assert wait_for(lambda: len(list_checkpoints(job_b / "checkpoints")) >= 1, 120)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = [s for s, _ in list_checkpoints(job_b / "checkpoints")]
@@ -166,7 +158,7 @@ def test_sigterm_writes_checkpoint_and_resumes(tmp_path: Path) -> None:
     job = tmp_path / DEFAULT_JOB
     proc = subprocess.Popen([sys.executable, "-m", "torchrings.run", *args], cwd=tmp_path,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    assert _wait_for(lambda: any((job / "trajectory").glob("*")) or
+    assert wait_for(lambda: any((job / "trajectory").glob("*")) or
                      (job / "tensorboard").is_dir(), 120)
     time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)

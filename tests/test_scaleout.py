@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import wait_for
 from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -48,15 +49,6 @@ def popen(args: list[str], cwd: Path, env: dict | None = None) -> subprocess.Pop
     return subprocess.Popen([sys.executable, "-m", "torchrings.run", *args], cwd=cwd,
                             env=env or _env(), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-
-
-def wait_for(cond, timeout: float) -> bool:
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def jobs_in(sweep: Path) -> list[str]:
