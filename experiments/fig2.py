@@ -17,7 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from torchrings import ModelParams, read_trajectory
-from torchrings.analysis import replica_average
+from torchrings.analysis import fit_power_law, fit_power_law_replicas, replica_average
 from torchrings.config import PHYSICS_KEYS
 from torchrings.plotting import draw_positions
 from torchrings.sweep import find_jobs
@@ -54,10 +54,26 @@ def collect(jobs: list) -> dict[float, tuple]:
     return out
 
 
+def decay(t: np.ndarray, G: np.ndarray, t_min: float) -> dict[str, float]:
+    """Power-law fit ``gamma/gamma_0 ~ t^a`` over ``t >= t_min`` (error bar from the
+    replicas where there are several), for comparison with Fig. 4's exponent."""
+    if t[-1] <= 10 * t_min:  # less than a decade: no fit
+        return {"decay_exponent": float("nan"), "decay_exponent_err": float("nan"),
+                "fit_t_min": t_min}
+    if G.shape[0] > 1:
+        p = fit_power_law_replicas(t, G, t_min=t_min, log_bins=20)
+    else:
+        p = fit_power_law(t, G[0], t_min=t_min, log_bins=20)
+    return {"decay_exponent": p.exponent, "decay_exponent_err": p.exponent_err,
+            "fit_t_min": t_min}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=Path("outputs/fig2"))
     ap.add_argument("--out", type=Path, default=HERE)
+    ap.add_argument("--fit-t-min", type=float, default=50.0,
+                    help="start of the power-law fit of gamma(t) (tau_R)")
     a = ap.parse_args()
     series = collect(find_jobs(a.runs))
     if not series:
@@ -80,7 +96,7 @@ def main() -> None:
                         "gamma_final": float(np.nanmean(G[:, last])),
                         "gamma_final_spread": float(np.nanstd(G[:, last].mean(axis=1))),
                         "gamma_at_half": float(np.nanmean(G[:, np.abs(t - t[-1] / 2).argmin()])),
-                        "replicas": G.shape[0], "N": params.N})
+                        "replicas": G.shape[0], "N": params.N, **decay(t, G, a.fit_t_min)})
         ax = fig.add_subplot(grid[0, k])
         draw_positions(pos, types, params, ax=ax,
                        title=f"$\\Lambda = {lam:g}$, t = {t_snap:.0f}")
@@ -106,7 +122,8 @@ def main() -> None:
     for r in sorted(summary, key=lambda r: r["Lambda"]):
         print(f"Lambda = {r['Lambda']:>5g}: gamma(t_final = {r['t_final']:.0f}) = "
               f"{r['gamma_final']:.3f} +- {r['gamma_final_spread']:.3f}; at t/2: "
-              f"{r['gamma_at_half']:.3f}")
+              f"{r['gamma_at_half']:.3f}; gamma ~ t^({r['decay_exponent']:.3f} +- "
+              f"{r['decay_exponent_err']:.3f}) for t >= {r['fit_t_min']:g}")
 
 
 if __name__ == "__main__":

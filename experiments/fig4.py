@@ -31,6 +31,18 @@ def fit(t: np.ndarray, Y: np.ndarray, t_min: float, t_max: float):
     return fit_power_law(t, Y[0], t_min=t_min, t_max=t_max, log_bins=20)
 
 
+def curves(jobs: list) -> list[tuple]:
+    """``(job, Pe, replica indices)`` per curve: one per job, or one per distinct Pe of a
+    job whose replicas differ in Pe (``replica_Pe``)."""
+    out = []
+    for job in jobs:
+        cfg = job.config
+        pes = cfg.get("replica_Pe") or [cfg["Pe"]] * int(cfg.get("replicas") or 1)
+        for pe in sorted({float(v) for v in pes}):
+            out.append((job, pe, [b for b, v in enumerate(pes) if float(v) == pe]))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=Path("outputs/fig4"))
@@ -46,32 +58,31 @@ def main() -> None:
     FigureCanvasAgg(fig)
     ax = fig.subplots(2, 3)
     rows = []
-    for job in sorted(jobs, key=lambda j: (float(j.config["f"]), float(j.config["Pe"]))):
+    for job, pe, sel in sorted(curves(jobs), key=lambda c: (float(c[0].config["f"]), c[1])):
         cfg = job.config
         vary_f = "fig4_ratio" in job.name or float(cfg["f"]) != 0.3
-        label = f"f = {cfg['f']:g}" if vary_f else f"Pe = {cfg['Pe']:g}"
+        label = f"f = {cfg['f']:g}" if vary_f else f"Pe = {pe:g}"
         col = 1 if vary_f else 0
         obs = read_trajectory(job.path).observables
         t = obs["gamma"]["time"]
         t_max = a.t_max if a.t_max is not None else float(t[-1])
-        out = {"job": job.name, "N": cfg["N"], "Pe": cfg["Pe"], "f": cfg["f"],
-               "t_final": float(t[-1]), "fit_t_min": a.t_min, "fit_t_max": t_max}
+        out = {"job": job.name, "N": cfg["N"], "Pe": pe, "f": cfg["f"],
+               "replicas": len(sel), "t_final": float(t[-1]), "fit_t_min": a.t_min,
+               "fit_t_max": t_max}
+        means = {}
         for r, name in enumerate(("gamma", "M")):
             v = obs[name]["value"]
-            Y = v[None, :] if v.ndim == 1 else v.T
+            Y = (v[None, :] if v.ndim == 1 else v.T)[sel]
             Yn = Y / Y[:, :1]
             mean = replica_average(Yn).mean
+            means[name] = replica_average(Y).mean
             p = fit(t, Y, a.t_min, t_max)
             out[f"{name}_exponent"], out[f"{name}_exponent_err"] = p.exponent, p.exponent_err
             ax[r, col].loglog(t[1:], mean[1:], label=f"{label}: {p.exponent:.3f} ± "
                               f"{p.exponent_err:.3f}")
             tt = np.geomspace(max(a.t_min, t[1]), t_max, 20)
             ax[r, col].loglog(tt, p(tt), "k--", lw=0.8)
-        g = replica_average(obs["gamma"]["value"].T if obs["gamma"]["value"].ndim > 1
-                            else obs["gamma"]["value"]).mean
-        m = replica_average(obs["M"]["value"].T if obs["M"]["value"].ndim > 1
-                            else obs["M"]["value"]).mean
-        ax[0, 2].loglog(m, g, ".", ms=2, label=label)
+        ax[0, 2].loglog(means["M"], means["gamma"], ".", ms=2, label=label)
         rows.append(out)
     for c, what in enumerate(("Pe (f = 0.3)", "type ratio (Pe = 0.4)")):
         ax[0, c].set_ylabel(r"$\gamma/\gamma_0$")

@@ -143,7 +143,13 @@ def dense_config(params: tr.ModelParams, seed: int = 0, noise: float = 0.12,
     """
     s = tr.init_state(params, mode="mixed", seed=seed, dtype=torch.float64)
     rng = np.random.default_rng(1000 + seed)
-    x = s.positions.numpy().copy()
+    # rings nearest the centre first (the numbering of earlier versions of init_state), so
+    # that this configuration does not depend on how init_state numbers its rings
+    c = s.positions.numpy().mean(axis=1)
+    near = np.lexsort((np.round(np.mod(np.arctan2(c[:, 1], c[:, 0]), 2 * np.pi), 9),
+                       np.round(np.hypot(c[:, 0], c[:, 1]), 9)))
+    x = s.positions.numpy()[near].copy()
+    types = s.types.numpy()[near]
     n = params.n
     x += noise * rng.standard_normal(x.shape)
     centre = x.mean(axis=1)
@@ -155,7 +161,7 @@ def dense_config(params: tr.ModelParams, seed: int = 0, noise: float = 0.12,
     shift = push_out * centre[out] / rc[out, None]
     x[out] += shift[:, None, :]
     theta = rng.uniform(0, 2 * np.pi, size=x.shape[0])
-    return make_state(x, s.types.numpy(), theta)
+    return make_state(x, types, theta)
 
 
 def situations(params: tr.ModelParams, state: RingState) -> dict[str, int]:

@@ -16,8 +16,9 @@ and the JSON keeps every segment.
 
 Reported per configuration: particle-steps per second ``B N n steps / s``, ms per step,
 the rebuilds per step and the mean time of one rebuild (both measured in the timed
-segments, the rebuild time is part of the step time), peak memory, the neighbour-list
-width K and the mean number of listed neighbours, and the compile time. The JSON also
+segments, the rebuild time is part of the step time), peak memory (before any
+statistics), the width K0 of the step table's main part and the mean number of neighbours
+in the step table, and the compile time. The JSON also
 records the machine, the thread count, the torch version and the git commit.
 
 Examples::
@@ -189,8 +190,9 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
         segments.append({"steps": steps, "seconds": t, "builds": build["n"],
                          "build_seconds": build["s"]})
     best = min(segments, key=lambda s: s["seconds"])
-    table = sim.nlist.table
-    listed = float((table < table.shape[0]).sum()) / table.shape[0]
+    peak = _rss_mib()  # before the statistics below (which may search the public list)
+    sp = sim.step_pairs
+    listed = float((sp.main < P).sum() + (sp.ov < P).sum()) / P  # the step's neighbours
     total_builds = sum(s["builds"] for s in segments)
     total_steps = sum(s["steps"] for s in segments)
     out = dict(cfg)
@@ -206,9 +208,10 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
                        if total_builds else float("nan")),
         "rebuild_fraction": (sum(s["build_seconds"] for s in segments)
                              / sum(s["seconds"] for s in segments)),
-        "capacity_K": int(sim.nlist.capacity), "mean_neighbours": listed,
+        "capacity_K": int(sp.capacity[0]), "step_capacity": list(sp.capacity),
+        "mean_neighbours": listed,
         "skin": sim.nlist.skin, "first_step_s": first_step_s,
-        "peak_rss_mib": _rss_mib(), "rss_after_import_mib": rss_import,
+        "peak_rss_mib": peak, "rss_after_import_mib": rss_import,
         "segments": segments, "threads": torch.get_num_threads(),
         "finite": bool(torch.isfinite(sim.state.positions).all()),
     })

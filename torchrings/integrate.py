@@ -75,6 +75,16 @@ _COMPILED: dict[str, Callable] = {}
 RECOMPILE_LIMIT = 64
 
 
+def raise_recompile_limit() -> None:
+    """Allow :data:`RECOMPILE_LIMIT` compiled shapes per function (torch's default is 8)."""
+    import torch._dynamo
+
+    cfg = torch._dynamo.config
+    for name in ("recompile_limit", "cache_size_limit"):
+        if hasattr(cfg, name) and getattr(cfg, name) < RECOMPILE_LIMIT:
+            setattr(cfg, name, RECOMPILE_LIMIT)
+
+
 def compiled_step() -> Callable:
     """``torch.compile(fused_step, dynamic=False)``, created once per process.
 
@@ -84,12 +94,7 @@ def compiled_step() -> Callable:
     """
     fn = _COMPILED.get("step")
     if fn is None:
-        import torch._dynamo
-
-        cfg = torch._dynamo.config
-        for name in ("recompile_limit", "cache_size_limit"):
-            if hasattr(cfg, name) and getattr(cfg, name) < RECOMPILE_LIMIT:
-                setattr(cfg, name, RECOMPILE_LIMIT)
+        raise_recompile_limit()
         # the table is built in range: no per-gather bounds check in the generated code
         fn = torch.compile(fused_step, dynamic=False,
                            options={"assert_indirect_indexing": False})

@@ -45,6 +45,13 @@ def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: in
     return torch.stack([col, row], dim=1).to(positions.dtype) * extent
 
 
+def check_finite(points: torch.Tensor) -> None:
+    """Raise a ``ValueError`` that says so when ``points`` hold NaN or inf (a host sync)."""
+    if not bool(torch.isfinite(points).all()):
+        raise ValueError("positions are not finite (NaN or inf): the system blew up "
+                         "(is dt too large for the stiffness?)")
+
+
 def neighbour_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """All ordered pairs ``(i, j)``, ``i != j``, with ``|x_i - x_j| <= cutoff``.
@@ -261,6 +268,7 @@ class VerletList:
         self.pair_i = self.pair_j = self.pair_d2 = self.pair_group = None
         self.counts: torch.Tensor | None = None
         self._table: torch.Tensor | None = None
+        self._pending: tuple[torch.Tensor, int] | None = None
 
     def __repr__(self) -> str:
         return (f"VerletList(cutoff={self.cutoff}, skin={self.skin}, ring_size="
@@ -274,6 +282,7 @@ class VerletList:
     def table(self) -> torch.Tensor | None:
         """The padded ``(P, capacity)`` int64 table of the last build (rows ascending,
         sentinel ``P``); made on first access after a build."""
+        self.ensure_pairs()
         if self._table is None and self.pair_i is not None:
             self._table = pairs_to_table(self.pair_i, self.pair_j, self.n_particles,
                                          self.capacity, group=self.pair_group)
@@ -281,16 +290,41 @@ class VerletList:
 
     def build(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int) -> None:
         """Rebuild from ``(R, n, 2)`` positions (replicas placed apart)."""
+        self._search(positions, system, n_systems)
+        self.reference = positions.detach().clone()
+        self.n_builds += 1
+
+    def mark_built(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int
+                   ) -> None:
+        """Record a build done elsewhere (the compiled step table) at ``positions``; the
+        pair list and :attr:`table` of these positions are then searched on first use."""
+        self.pair_i = self.pair_j = self.pair_d2 = self.pair_group = None
+        self.counts = self._table = None
+        self.reference = positions.detach().clone()
+        self._pending = (system, n_systems)
+        self.n_builds += 1
+
+    def ensure_pairs(self) -> None:
+        """Search the pairs of the last :meth:`mark_built` positions if not done yet."""
+        if self.pair_i is None and self._pending is not None and self.reference is not None:
+            self._search(self.reference, *self._pending)
+
+    @property
+    def placement_margin(self) -> float:
+        """Gap between replicas' tiles in the search (see :func:`replica_offsets`)."""
+        return 4.0 * self.radius
+
+    def _search(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int) -> None:
         R, n, _ = positions.shape
         pts = positions.detach()
         if n_systems > 1:
-            pts = pts + replica_offsets(pts, system, n_systems, 4.0 * self.radius)[:, None, :]
+            pts = pts + replica_offsets(pts, system, n_systems,
+                                        self.placement_margin)[:, None, :]
         P = R * n
         self.pair_i = self.pair_j = self.pair_d2 = self.pair_group = None  # free first
         self._table = None
-        if not bool(torch.isfinite(pts).all()):
-            raise ValueError("positions are not finite (NaN or inf): the system blew up "
-                             "(is dt too large for the stiffness?)")
+        self._pending = None
+        check_finite(pts)
         i, j, d2, group = neighbour_pairs(pts.reshape(P, 2), self.radius, ring_size=n)
         counts = torch.bincount(i, minlength=P)
         max_count = int(counts.max()) if i.numel() else 0
@@ -303,8 +337,6 @@ class VerletList:
         self.counts = counts
         self.n_particles = P
         self._table = None
-        self.reference = positions.detach().clone()
-        self.n_builds += 1
 
     def max_displacement(self, positions: torch.Tensor) -> torch.Tensor:
         """Largest particle displacement since the last build (a 0-d tensor)."""
@@ -312,7 +344,7 @@ class VerletList:
 
     def needs_rebuild(self, positions: torch.Tensor) -> bool:
         """True when the list is missing or some particle moved more than skin/2."""
-        if self.pair_i is None or self.reference is None:
+        if self.reference is None or (self.pair_i is None and self._pending is None):
             return True
         if self.reference.shape != positions.shape:
             return True

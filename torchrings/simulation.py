@@ -21,6 +21,7 @@ from .integrate import compiled_step, fused_step
 from .neighbors import VerletList
 from .params import ModelParams
 from .state import RingState
+from .step_table import compiled_step_pairs
 
 #: With ``check_every > 1``: factor on the last seen per-step displacement when planning
 #: the next check (the list must last until then).
@@ -108,6 +109,7 @@ class Simulation:
         """The padded neighbour table of the last build with its flags (for the public
         force and energy functions, e.g. ``energy_terms(sim.state, params, sim.pairs)``)."""
         if self._pairs is None and self.step_pairs is not None:
+            self.nlist.ensure_pairs()
             self._pairs = pair_data(self.nlist.table, self.state.types, self.state.n_per_ring)
         return self._pairs
 
@@ -116,10 +118,18 @@ class Simulation:
         s = self.state
         nl = self.nlist
         self.step_pairs = self._pairs = None  # free the old tables before the build
-        nl.build(s.positions, s.system, s.n_systems)
-        self.step_pairs = step_pairs(
-            nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles, s.n_per_ring,
-            s.types, self.params.sigma + nl.skin, self._step_capacity)
+        same_ring = self.params.sigma + nl.skin
+        sp = None
+        if self.compiled:  # two compiled passes; None when too dense for them
+            sp = compiled_step_pairs(s.positions, s.system, s.n_systems, s.types, nl.radius,
+                                     same_ring, self._step_capacity, nl.placement_margin)
+        if sp is not None:
+            nl.mark_built(s.positions, s.system, s.n_systems)
+        else:
+            nl.build(s.positions, s.system, s.n_systems)
+            sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
+                            s.n_per_ring, s.types, same_ring, self._step_capacity)
+        self.step_pairs = sp
         self._step_capacity = self.step_pairs.capacity
         if not self.compiled:
             self.step_pairs.prepare_eager(self._block, self.coeffs.eps_adh, s.dtype)

@@ -175,7 +175,17 @@ def _init_one(params: ModelParams, mode: str, seed: int) -> tuple[np.ndarray, ..
     else:  # segregated: sites are sorted by distance, nearest first
         types[: params.N1] = 1
     theta = rng.uniform(0.0, 2.0 * np.pi, size=params.N)
-    return pos, theta, types
+    # number the rings row by row of the lattice (a relabelling: the configuration and
+    # every observable are unchanged), so that rings near in space are near in memory,
+    # like the cell-sorted order of the neighbour search
+    perm = spatial_order(sites, lattice_spacing(params))
+    return pos[perm], theta[perm], types[perm]
+
+
+def spatial_order(sites: np.ndarray, a: float) -> np.ndarray:
+    """Permutation sorting lattice ``sites`` by lattice row (``y``), then by ``x``."""
+    row = np.round(sites[:, 1] / (a * math.sqrt(3.0) / 2.0)).astype(np.int64)
+    return np.lexsort((sites[:, 0], row))
 
 
 def init_state(params: ModelParams, mode: str = "mixed", seed: int | list[int] = 0,
@@ -187,7 +197,8 @@ def init_state(params: ModelParams, mode: str = "mixed", seed: int | list[int] =
     ``mixed``: rings on the N hexagonal sites nearest the centre, each a randomly
     rotated regular n-gon of area A0, exactly ``round(f N)`` type-1 rings at random
     sites, uniform random polarity. ``segregated``: the same with the type-1 rings on
-    the sites nearest the centre.
+    the sites nearest the centre. Rings are numbered row by row of the lattice
+    (:func:`spatial_order`), for memory locality.
 
     ``seed`` may be a list of seeds, one per replica; ``replicas=B`` with an int seed
     uses seeds ``seed, seed+1, ..., seed+B-1``. The state is drawn on the CPU in

@@ -1,0 +1,116 @@
+"""The compiled build of the step table (``torchrings.step_table``) against the eager
+build (``neighbour_pairs`` + ``step_pairs``): the same table, bit for bit."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torchrings as tr
+from torchrings import ModelParams
+from torchrings.forces import step_pairs
+from torchrings.neighbors import VerletList
+from torchrings.step_table import (
+    _popcount,
+    cell_runs,
+    compiled_step_pairs,
+    run_length,
+    word_dtype,
+)
+
+SKIN = 1.0
+
+
+def _eager(state, params, capacity=None):
+    nl = VerletList(cutoff=params.cutoff, skin=SKIN, ring_size=params.n)
+    nl.build(state.positions, state.system, state.n_systems)
+    sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
+                    params.n, state.types, params.sigma + SKIN, capacity)
+    return sp, nl
+
+
+def _compiled(state, params, capacity=None):
+    nl = VerletList(cutoff=params.cutoff, skin=SKIN, ring_size=params.n)
+    return compiled_step_pairs(state.positions, state.system, state.n_systems, state.types,
+                               nl.radius, params.sigma + SKIN, capacity, nl.placement_margin)
+
+
+def _assert_same(a, b):
+    assert a.capacity == b.capacity
+    for x, y in zip(a.tensors(), b.tensors(), strict=True):
+        assert x.shape == y.shape and torch.equal(x, y)
+
+
+@pytest.mark.parametrize("dtype", [torch.int32, torch.int64])
+def test_popcount_counts_bits(dtype):
+    top = 30 if dtype == torch.int32 else 62
+    vals = [0, 1, 2, 3, 0b1011, (1 << top) - 1, 1 << (top - 1), 0x2AAAAAAA]
+    x = torch.tensor(vals, dtype=dtype)
+    assert _popcount(x).tolist() == [bin(v).count("1") for v in vals]
+
+
+def test_run_length_rounds_and_refuses_overlong_runs():
+    assert run_length(torch.tensor([[3, 13]])) == 16
+    assert run_length(torch.tensor([[0]])) == 4
+    assert run_length(torch.tensor([[62]])) == 62
+    assert run_length(torch.tensor([[63]])) is None
+    assert word_dtype(30) == torch.int32 and word_dtype(31) == torch.int64
+
+
+def test_equals_eager_build_on_a_running_dense_system():
+    """After 60 steps of a 120-ring system (deformed rings, overlaps, the wall): the same
+    slots in the same order, the same overflow columns, the same capacities; also with a
+    forced tiny main part (almost everything in the overflow)."""
+    p = ModelParams(N=120, Lambda=10.0)
+    sim = tr.Simulation(p, tr.init_state(p, seed=4), seed=4)
+    sim.run(60)
+    s = sim.state
+    want, nl = _eager(s, p)
+    assert nl.counts.max() > want.capacity[0]  # the overflow part is used
+    _assert_same(_compiled(s, p), want)
+    _assert_same(_compiled(s, p, (2, 4, 16)), _eager(s, p, (2, 4, 16))[0])
+
+
+def test_equals_eager_build_for_replicas_and_wide_words():
+    """Three replicas (placed apart, never neighbours), and a compressed copy whose runs
+    exceed 30 candidates (int64 words); a crushed copy beyond 62 is refused (None)."""
+    p = ModelParams(N=40)
+    st = tr.init_state(p, seed=1, replicas=3)
+    _assert_same(_compiled(st, p), _eager(st, p)[0])
+    one = tr.init_state(p, seed=2)
+    dense = _scaled(one, 0.45)
+    radius = p.cutoff + SKIN
+    assert 30 < run_length(cell_runs(dense.positions.reshape(-1, 2), radius)[4]) <= 62
+    _assert_same(_compiled(dense, p), _eager(dense, p)[0])
+    assert _compiled(_scaled(one, 0.05), p) is None
+
+
+def _scaled(state, f):
+    from dataclasses import replace
+
+    return replace(state, positions=state.positions * f)
+
+
+def test_compiled_simulation_builds_public_pairs_on_demand():
+    """With ``compile=True`` the public padded table is searched only when asked for, and
+    equals the eager simulation's."""
+    p = ModelParams(N=50)
+    a = tr.Simulation(p, tr.init_state(p, seed=0), seed=0, compile=True)
+    b = tr.Simulation(p, tr.init_state(p, seed=0), seed=0)
+    a.run(3)
+    b.run(3)
+    assert a.nlist.pair_i is None  # not searched by the step
+    assert torch.equal(a.nlist.table, b.nlist.table)
+    assert torch.equal(a.pairs.table, b.pairs.table)
+    assert torch.allclose(a.state.positions, b.state.positions, atol=1e-12)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_compiled_build_on_cuda_equals_cpu_eager_build():
+    p = ModelParams(N=120, Lambda=10.0)
+    st = tr.init_state(p, seed=4, replicas=2)
+    want = _eager(st, p)[0]
+    got = _compiled(st.to("cuda"), p)
+    assert got.capacity == want.capacity
+    for x, y in zip(got.tensors(), want.tensors(), strict=True):
+        assert torch.equal(x.cpu(), y)

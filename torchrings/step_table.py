@@ -1,0 +1,236 @@
+"""The step's neighbour table, built by two compiled passes (the compiled step's rebuild).
+
+:func:`torchrings.neighbors.neighbour_pairs` followed by
+:func:`torchrings.forces.step_pairs` builds the step table with about fifty eager passes
+over the candidates and the pairs (compactions, gathers, scatters). Here the same table
+(bit for bit: same pairs, same slot order, same capacities) comes from two fused loops that
+``torch.compile`` turns into one C++ (or Triton) kernel each, with static shapes:
+
+1. :func:`cell_runs` (eager, O(P)): sort the points by cell (cells of half the list
+   radius); for each point the five grid rows of its 5 x 5 stencil are five contiguous
+   runs ``start[dy] .. start[dy] + length[dy]`` of the sorted order.
+2. :func:`_count_pass` visits the ``5 x L`` candidates of every point (``L`` the longest
+   run) and keeps a candidate when it is within the list radius, not the point itself,
+   not a bonded neighbour, and (same ring only) within ``sigma + skin``; the keep flags of
+   each run are packed as the bits of an integer word. The per-particle counts choose the
+   capacities ``(K0, K1, Q)`` (:func:`torchrings.forces.choose_capacity`) on the host.
+3. :func:`_fill_pass` walks each point's set bits in order (lowest first: the order in
+   which :func:`neighbour_pairs` lists them) and writes the packed slot of the ``k``-th
+   neighbour into row ``k``: a gather-only loop over ``(K0 + K1, P)``, no scatter, no
+   compaction.
+
+Only the rebuild check syncs with the host (capacities and ``L`` are chosen there), as in
+the eager build. The function used is shared per process and compiles once per
+``(P, L, capacity)``; ``L`` is rounded up so that it rarely changes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from .forces import INDEX_BITS, StepPairs, choose_capacity
+from .neighbors import CELLS_PER_CUTOFF, check_finite, replica_offsets, ring_of
+
+#: Bits of one int64 word that hold keep flags (the sign bit and one more stay clear).
+WORD_BITS = 62
+#: Stencil rows (``2 * CELLS_PER_CUTOFF + 1``).
+ROWS = 2 * CELLS_PER_CUTOFF + 1
+#: Longest run this build handles (one run per word); denser packings use the eager build.
+MAX_RUN = WORD_BITS
+#: Bit of the type-1 flag in the sorted particles' tagged index (indices stay below it).
+TAG_BIT = 30
+TAG_MASK = (1 << TAG_BIT) - 1
+#: ``L`` is rounded up to a multiple of this (fewer recompiles as the system evolves).
+RUN_ROUND = 4
+
+def _popcount(x: torch.Tensor) -> torch.Tensor:
+    """Set bits of non-negative int32 or int64 ``x`` (SWAR; no multiplication, so no
+    overflow)."""
+    wide = x.dtype == torch.int64
+    m1, m2, m4 = ((0x5555555555555555, 0x3333333333333333, 0x0F0F0F0F0F0F0F0F) if wide
+                  else (0x55555555, 0x33333333, 0x0F0F0F0F))
+    x = x - ((x >> 1) & m1)
+    x = (x & m2) + ((x >> 2) & m2)
+    x = (x + (x >> 4)) & m4
+    x = x + (x >> 8)
+    x = x + (x >> 16)
+    if wide:
+        x = x + (x >> 32)
+    return x & 0x7F
+
+
+def word_dtype(L: int) -> torch.dtype:
+    """int32 words for runs of up to 30 candidates, else int64 (sign bit kept clear)."""
+    return torch.int32 if L <= 30 else torch.int64
+
+
+def word_bits(dtype: torch.dtype) -> int:
+    return 30 if dtype == torch.int32 else WORD_BITS
+
+
+def cell_runs(points: torch.Tensor, radius: float
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sort ``(P, 2)`` points by cell; return ``(order, sx, sy, start, length)``.
+
+    ``order`` (int32) is the cell-sorted order, ``sx, sy`` the sorted coordinates and
+    ``start, length`` (int32, ``(ROWS, P)``, sorted order) the runs of the sorted order
+    that hold the cells of each stencil row of each point.
+    """
+    reach = CELLS_PER_CUTOFF
+    cell = float(radius) / CELLS_PER_CUTOFF
+    lo = points.min(dim=0).values
+    cxy = torch.floor((points - lo) / cell).to(torch.int64)
+    ncx, ncy = (int(v) + 1 for v in cxy.max(dim=0).values.tolist())
+    cid = cxy[:, 0] + ncx * cxy[:, 1]
+    order = torch.sort(cid, stable=True).indices
+    counts = torch.bincount(cid, minlength=ncx * ncy)
+    ends = torch.cumsum(counts, 0).to(torch.int32)
+    starts = ends - counts.to(torch.int32)
+    scxy = cxy.index_select(0, order)
+    scx, scy = scxy[:, 0], scxy[:, 1]
+    left = (scx - reach).clamp_(min=0)
+    right = (scx + reach).clamp_(max=ncx - 1)
+    dys = torch.arange(-reach, reach + 1, device=points.device)
+    ry = scy[None, :] + dys[:, None]  # (ROWS, P)
+    inside = (ry >= 0) & (ry < ncy)
+    ry = ry.clamp_(0, ncy - 1).mul_(ncx)
+    start = starts[left[None, :] + ry]
+    length = torch.where(inside, ends[right[None, :] + ry] - start, 0)
+    sp = points.index_select(0, order)
+    return (order.to(torch.int32), sp[:, 0].contiguous(), sp[:, 1].contiguous(),
+            start.contiguous(), length.to(torch.int32).contiguous())
+
+
+def _candidates(sx, sy, tagged, first, start, length, n: int, cut2: float, same2: float,
+                L: int):
+    """Keep flags of the ``(ROWS, L, P)`` candidates (see the module docstring).
+
+    ``tagged``: sorted particles' original index with the type-1 flag at bit 30;
+    ``first``: the original index of the first particle of each sorted particle's ring.
+    """
+    P = sx.shape[0]
+    b = torch.arange(L, device=sx.device, dtype=torch.int32)[None, :, None]
+    valid = b < length[:, None, :]
+    cand = torch.where(valid, start[:, None, :] + b, 0)
+    dx = sx[cand] - sx
+    dy = sy[cand] - sy
+    r2 = dx * dx + dy * dy
+    j = tagged[cand] & TAG_MASK
+    i = tagged & TAG_MASK
+    same = (j >= first) & (j < first + n)
+    gap = (j - i).abs()
+    bonded = (gap == 1) | (gap == n - 1)
+    me = cand == torch.arange(P, device=sx.device, dtype=torch.int32)
+    return valid & (r2 <= cut2) & ((~same) | ((r2 <= same2) & ~me & ~bonded)), b
+
+
+def _count_pass(sx, sy, tagged, first, start, length, n: int, cut2: float, same2: float,
+                L: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(words, counts)``: the keep bits of each run ``(ROWS, P)`` (sorted order)
+    and the neighbours of each particle ``(P,)`` int64 (original order)."""
+    keep, b = _candidates(sx, sy, tagged, first, start, length, n, cut2, same2, L)
+    wt = word_dtype(L)
+    words = (keep.to(wt) << b.to(wt)).sum(1, dtype=wt)
+    per = _popcount(words).sum(0, dtype=torch.int64)
+    counts = torch.zeros_like(per).index_put(((tagged & TAG_MASK).to(torch.int64),), per)
+    return words, counts
+
+
+def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: int,
+               rows: int) -> torch.Tensor:
+    """``(rows, C)`` packed slots of the particles ``cols`` (original indices; ``P`` =
+    none): row ``k`` holds the particle's ``(first_row + k)``-th kept candidate in run
+    order, or the sentinel ``P``.
+
+    The candidate lies in the first run whose cumulative bit count exceeds its rank;
+    inside that run, its bit is found by binary lifting on prefix bit counts.
+    """
+    P = tagged.shape[0]
+    real = cols < P
+    at = inverse.index_select(0, torch.where(real, cols, 0)).to(torch.int64)
+    w = words.index_select(1, at)  # (ROWS, C)
+    st = start.index_select(1, at)
+    ring_first = first.index_select(0, at)
+    pc = _popcount(w)
+    cum = torch.cumsum(pc, 0, dtype=w.dtype)
+    k = torch.arange(first_row, first_row + rows, device=w.device, dtype=w.dtype)[:, None]
+    run = (cum[:, None, :] <= k[None]).sum(0)  # (rows, C): the run of slot k, ROWS = none
+    found = (run < ROWS) & real
+    run = run.clamp(max=ROWS - 1)
+    wk = w.gather(0, run)
+    kk = k - (cum - pc).gather(0, run)  # rank of the slot inside its run
+    m = torch.zeros_like(wk)
+    top = word_bits(w.dtype)
+    for step in (32, 16, 8, 4, 2, 1)[(1 if top < 32 else 0):]:
+        t = (m + step).clamp(max=top)  # largest m with popcount(wk below bit m) <= kk
+        m = torch.where(_popcount(wk & ((1 << t) - 1)) <= kk, t, m)
+    tj = tagged[torch.where(found, st.gather(0, run) + m.to(torch.int32), 0)]
+    j = tj & TAG_MASK
+    other = (j < ring_first) | (j >= ring_first + n)
+    code = other.to(torch.int32) + (other & ((tj >> TAG_BIT) > 0)).to(torch.int32)
+    return torch.where(found, j | (code << INDEX_BITS), P)
+
+
+_COMPILED: dict[str, Callable] = {}
+
+
+def _compiled(name: str, fn: Callable) -> Callable:
+    """One ``torch.compile`` per pass and process (shared by every simulation)."""
+    if name not in _COMPILED:
+        from .integrate import raise_recompile_limit
+
+        raise_recompile_limit()
+        _COMPILED[name] = torch.compile(fn, dynamic=False,
+                                        options={"assert_indirect_indexing": False})
+    return _COMPILED[name]
+
+
+def run_length(length: torch.Tensor) -> int | None:
+    """``L`` for the candidate passes (the longest run, rounded up), or None when a run
+    is longer than one word holds (then the eager build is used)."""
+    longest = int(length.max()) if length.numel() else 0
+    if longest > MAX_RUN:
+        return None
+    return min(MAX_RUN, max(RUN_ROUND, RUN_ROUND * math.ceil(longest / RUN_ROUND)))
+
+
+def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
+                        types: torch.Tensor, radius: float, same_ring_radius: float,
+                        capacity: tuple[int, int, int] | None, margin: float
+                        ) -> StepPairs | None:
+    """:class:`StepPairs` of ``(R, n, 2)`` positions, equal to
+    ``step_pairs(*neighbour_pairs(...))`` (replicas placed ``margin`` apart), or None when
+    the packing is too dense for one word per run (the caller then builds eagerly)."""
+    R, n, _ = positions.shape
+    P = R * n
+    pts = positions.detach()
+    if n_systems > 1:
+        pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
+    check_finite(pts)
+    order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius)
+    L = run_length(length)
+    if L is None:
+        return None
+    ring_s = ring_of(P, n, positions.device).index_select(0, order)
+    tagged = order | ((types == 1).index_select(0, ring_s).to(torch.int32) << TAG_BIT)
+    first = ring_s * n
+    cut2, same2 = float(radius) ** 2, float(same_ring_radius) ** 2
+    words, counts = _compiled("count", _count_pass)(sx, sy, tagged, first, start, length,
+                                                    n, cut2, same2, L)
+    K0, K1, Q = choose_capacity(counts, capacity)
+    inverse = torch.empty_like(order).index_put_((order.to(torch.int64),),
+                                                 torch.arange(P, device=order.device,
+                                                              dtype=torch.int32))
+    fill = _compiled("fill", _fill_pass)
+    main = fill(words, tagged, first, start, inverse,
+                torch.arange(P, device=order.device, dtype=torch.int32), n, 0, K0)
+    ov_rows = (counts > K0).nonzero().squeeze(1)
+    q = ov_rows.shape[0]
+    ov_slot = torch.full((P,), Q, dtype=torch.int64, device=positions.device)
+    ov_slot[ov_rows] = torch.arange(q, device=positions.device)
+    ov_rows = torch.cat([ov_rows, ov_rows.new_full((Q - q,), P)])
+    ov = fill(words, tagged, first, start, inverse, ov_rows.to(torch.int32), n, K0, K1)
+    return StepPairs(main, ov, ov_rows, ov_slot, (K0, K1, Q))
