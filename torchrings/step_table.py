@@ -14,14 +14,15 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
    not a bonded neighbour, and (same ring only) within ``sigma + skin``; the keep flags of
    each run are packed as the bits of an integer word. The per-particle counts choose the
    capacities ``(K0, K1, Q)`` (:func:`torchrings.forces.choose_capacity`) on the host.
-3. :func:`_fill_pass` walks each point's set bits in order (lowest first: the order in
-   which :func:`neighbour_pairs` lists them) and writes the packed slot of the ``k``-th
-   neighbour into row ``k``: a gather-only loop over ``(K0 + K1, P)``, no scatter, no
-   compaction.
+3. :func:`_fill_pass` finds each point's ``k``-th set bit in run order (the order in
+   which :func:`neighbour_pairs` lists the pairs) and writes its packed slot into row
+   ``k``: a gather-only loop over ``(K0, P)`` for the main part and over ``(K1, Q)`` for
+   the overflow columns; no scatter, no compaction.
 
-Only the rebuild check syncs with the host (capacities and ``L`` are chosen there), as in
-the eager build. The function used is shared per process and compiles once per
-``(P, L, capacity)``; ``L`` is rounded up so that it rarely changes.
+Only the rebuild syncs with the host (``L`` and the capacities are chosen there), as the
+eager build does. The compiled passes are shared per process; the count pass compiles
+once per ``(P, L)`` and the fill pass once per ``(P, K0)`` and ``(Q, K1)``. ``L`` is
+rounded up so that it rarely changes, and the capacities only grow.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ TAG_BIT = 30
 TAG_MASK = (1 << TAG_BIT) - 1
 #: ``L`` is rounded up to a multiple of this (fewer recompiles as the system evolves).
 RUN_ROUND = 4
+
 
 def _popcount(x: torch.Tensor) -> torch.Tensor:
     """Set bits of non-negative int32 or int64 ``x`` (SWAR; no multiplication, so no
@@ -206,6 +208,8 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     the packing is too dense for one word per run (the caller then builds eagerly)."""
     R, n, _ = positions.shape
     P = R * n
+    if P >= 1 << INDEX_BITS:
+        raise ValueError(f"{P} particles: the step table packs indices below 2**{INDEX_BITS}")
     pts = positions.detach()
     if n_systems > 1:
         pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
