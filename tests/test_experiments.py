@@ -62,3 +62,18 @@ def test_experiment_runs_tiny_and_analyses(name: str, tmp_path: Path) -> None:
     pngs = list(fig_dir.glob("*.png"))
     assert len(pngs) == 1 and pngs[0].stat().st_size > 10_000
     assert list(fig_dir.glob("*.csv"))
+
+
+def test_fig4_curves_split_replicas_by_pe() -> None:
+    """A job whose replicas run different Pe (``replica_Pe``) gives one curve per Pe with
+    that Pe's replicas; a plain job gives one curve with all of them."""
+    import importlib.util
+    from types import SimpleNamespace
+
+    spec = importlib.util.spec_from_file_location("fig4", ROOT / "experiments" / "fig4.py")
+    fig4 = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fig4)
+    mixed = SimpleNamespace(config={"Pe": 0.4, "replicas": 4, "replica_Pe": [0.8, 0.2, 0.8, 0.4]})
+    plain = SimpleNamespace(config={"Pe": 0.4, "replicas": 2, "replica_Pe": None})
+    got = [(c[1], c[2]) for c in fig4.curves([mixed, plain])]
+    assert got == [(0.2, [1]), (0.4, [3]), (0.8, [0, 2]), (0.4, [0, 1])]
