@@ -179,3 +179,13 @@ def test_replica_average_with_nan_and_ragged_series() -> None:
     assert rag.count.tolist() == [2, 1] and math.isnan(rag.std[1])
     one = replica_average(np.array([1.0, 2.0]))
     assert one.mean.tolist() == [1.0, 2.0] and one.count.tolist() == [1, 1]
+
+
+def test_block_average_of_an_alternating_series_has_a_finite_error_bar() -> None:
+    """Pair averages of 0.5, 0.6, 0.5, ... are all 0.55 (a zero error bar at level 1): the
+    blocking must not divide by it. Seen with c_in of a Fig. 3 run."""
+    x = np.tile([0.5, 0.6], 64)
+    r = block_average(x)
+    assert r.mean == pytest.approx(0.55)
+    assert math.isfinite(r.stderr) and r.stderr > 0
+    assert math.isfinite(r.n_eff) and not r.converged

@@ -126,12 +126,14 @@ def block_average(x: ArrayLike) -> SteadyStateMean:
         if lev.block_size ** 3 > 2.0 * n * (lev.stderr / s0) ** 4:
             chosen = lev
             break
-    converged = chosen is not None and chosen.n_blocks >= 4
+    tiny = 1e-9 * s0  # (a vanishing error bar at a coarse level, e.g. of a series that
+    # alternates between two values, says nothing: take the largest error bar instead)
+    converged = chosen is not None and chosen.n_blocks >= 4 and chosen.stderr > tiny
     if not converged:
         usable = [lev for lev in levels if lev.n_blocks >= 4] or levels
         chosen = max(usable, key=lambda lev: lev.stderr)
     var = float(np.var(a, ddof=1))
-    n_eff = var / chosen.stderr ** 2
+    n_eff = var / chosen.stderr ** 2 if chosen.stderr > tiny else float(n)
     return SteadyStateMean(mean, chosen.stderr, n_eff, n, n / n_eff, chosen.block_size,
                            converged, "blocking", tuple(levels))
 
