@@ -135,6 +135,7 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
+    from .forces import INDEX_MASK
     from .params import ModelParams
     from .simulation import DEFAULT_SKIN, Simulation
     from .state import RingState
@@ -192,7 +193,8 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     best = min(segments, key=lambda s: s["seconds"])
     peak = _rss_mib()  # before the statistics below (which may search the public list)
     sp = sim.step_pairs
-    listed = float((sp.main < P).sum() + (sp.ov < P).sum()) / P  # the step's neighbours
+    listed = float(((sp.main & INDEX_MASK) < P).sum()
+                   + ((sp.ov & INDEX_MASK) < P).sum()) / P  # the step table's neighbours
     total_builds = sum(s["builds"] for s in segments)
     total_steps = sum(s["steps"] for s in segments)
     out = dict(cfg)
