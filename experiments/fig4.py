@@ -103,7 +103,8 @@ def main() -> None:
         w.writeheader()
         w.writerows(rows)
     for r in rows:
-        print(f"{r['job']}: gamma ~ t^({r['gamma_exponent']:.3f} ± {r['gamma_exponent_err']:.3f})"
+        print(f"{r['job']} (Pe = {r['Pe']:g}, f = {r['f']:g}, {r['replicas']} replica(s)): "
+              f"gamma ~ t^({r['gamma_exponent']:.3f} ± {r['gamma_exponent_err']:.3f})"
               f", M ~ t^({r['M_exponent']:.3f} ± {r['M_exponent_err']:.3f}) over "
               f"[{r['fit_t_min']:g}, {r['fit_t_max']:g}]")
 

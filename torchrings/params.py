@@ -28,8 +28,9 @@ class ModelParams:
 
     Defaults are MODEL.md's values. ``eps_P = 10`` and ``Lambda_bar = 1.0``
     (``Lambda_bar/eps_P = 0.1``) are MODEL.md's calibration starting point from
-    reference runs (MODEL.md, "Calibrating eps_P and Lambda_bar"); the calibration
-    evidence for them is kept in ``experiments/README.md``.
+    reference runs (MODEL.md, "Calibrating eps_P and Lambda_bar"), kept after our sweep
+    (eps_P = 1, 3, 10; ratios 0.01-0.3) and the N = 1000 Fig. 2 run: evidence and its
+    limits in ``experiments/README.md`` ("Calibrating", "Figures 2-4").
 
     Attributes:
         N: number of rings (>= 2).
