@@ -15,7 +15,7 @@ import pytest
 import torch
 
 import torchrings as tr
-from torchrings.state import RingState
+from torchrings.state import RingState, nearest_first
 
 REFERENCE_DIR = "/work/shared/reference"
 
@@ -145,9 +145,7 @@ def dense_config(params: tr.ModelParams, seed: int = 0, noise: float = 0.12,
     rng = np.random.default_rng(1000 + seed)
     # rings nearest the centre first (the numbering of earlier versions of init_state), so
     # that this configuration does not depend on how init_state numbers its rings
-    c = s.positions.numpy().mean(axis=1)
-    near = np.lexsort((np.round(np.mod(np.arctan2(c[:, 1], c[:, 0]), 2 * np.pi), 9),
-                       np.round(np.hypot(c[:, 0], c[:, 1]), 9)))
+    near = nearest_first(s.positions.numpy().mean(axis=1))
     x = s.positions.numpy()[near].copy()
     types = s.types.numpy()[near]
     n = params.n

@@ -9,10 +9,9 @@ import torch
 import torchrings as tr
 from torchrings import ModelParams
 from torchrings.forces import step_pairs
-from torchrings.neighbors import VerletList
+from torchrings.neighbors import VerletList, cell_runs
 from torchrings.step_table import (
     _popcount,
-    cell_runs,
     compiled_step_pairs,
     run_length,
     word_dtype,

@@ -461,6 +461,19 @@ def choose_capacity(counts: torch.Tensor, old: tuple[int, int, int] | None,
     return K0, K1, max(Q, 16)
 
 
+def overflow_columns(counts: torch.Tensor, K0: int, Q: int
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ov_rows, ov_slot)`` of :class:`StepPairs`: the particles with more than ``K0``
+    neighbours in ascending order, padded with the sentinel ``P`` to ``Q`` columns, and
+    each particle's column (``Q`` = none)."""
+    P = counts.shape[0]
+    ov_rows = (counts > K0).nonzero().squeeze(1)
+    q = ov_rows.shape[0]
+    ov_slot = torch.full((P,), Q, dtype=torch.int64, device=counts.device)
+    ov_slot[ov_rows] = torch.arange(q, device=counts.device)
+    return torch.cat([ov_rows, ov_rows.new_full((Q - q,), P)]), ov_slot
+
+
 def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.Tensor,
                P: int, n: int, types: torch.Tensor, same_ring_radius: float,
                capacity: tuple[int, int, int] | None, adapt: bool = True) -> StepPairs:
@@ -488,11 +501,7 @@ def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.
     sel = (rank < K0).nonzero().squeeze(1)
     flat = rank.index_select(0, sel) * P + i.index_select(0, sel)
     main_t.view(-1).index_put_((flat,), packed.index_select(0, sel))
-    ov_rows = (counts > K0).nonzero().squeeze(1)
-    q = ov_rows.shape[0]
-    ov_slot = torch.full((P,), Q, dtype=torch.int64, device=device)
-    ov_slot[ov_rows] = torch.arange(q, device=device)
-    ov_rows = torch.cat([ov_rows, ov_rows.new_full((Q - q,), P)])
+    ov_rows, ov_slot = overflow_columns(counts, K0, Q)
     ov_t = torch.full((K1, Q), P, dtype=torch.int32, device=device)
     extra = (rank >= K0).nonzero().squeeze(1)
     if extra.numel():

@@ -1,8 +1,8 @@
 """Neighbour search: a sort-based cell list feeding a Verlet list.
 
-The search (:func:`neighbour_pairs`) sorts the points by cell, so that the three cells of
-one grid row next to a point's cell are one contiguous run of the sorted order; each
-point's candidates are its three runs, enumerated exactly (no padding to the fullest
+The search (:func:`neighbour_pairs`) sorts the points by cell (:func:`cell_runs`), so that
+the cells of one grid row of a point's stencil are one contiguous run of the sorted order; each
+point's candidates are its runs, enumerated exactly (no padding to the fullest
 cell), filtered by distance and compacted. Time and memory are O(P) (points are
 processed in chunks), never O(P^2); the result is a compact pair list grouped by point.
 
@@ -52,6 +52,41 @@ def check_finite(points: torch.Tensor) -> None:
                          "(is dt too large for the stiffness?)")
 
 
+def cell_runs(points: torch.Tensor, radius: float
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sort ``(P, 2)`` points by cell; return ``(order, sx, sy, start, length)``.
+
+    Cells are ``radius / CELLS_PER_CUTOFF`` wide. ``order`` (int32) is the cell-sorted
+    order, ``sx, sy`` the sorted coordinates and ``start, length`` (int32,
+    ``(2 CELLS_PER_CUTOFF + 1, P)``, sorted order) the runs of the sorted order that hold
+    the cells of each stencil row of each point. Used by :func:`neighbour_pairs` and by
+    the compiled build (:mod:`torchrings.step_table`).
+    """
+    reach = CELLS_PER_CUTOFF
+    cell = float(radius) / CELLS_PER_CUTOFF
+    lo = points.min(dim=0).values
+    cxy = torch.floor((points - lo) / cell).to(torch.int64)
+    ncx, ncy = (int(v) + 1 for v in cxy.max(dim=0).values.tolist())
+    cid = cxy[:, 0] + ncx * cxy[:, 1]
+    order = torch.sort(cid, stable=True).indices
+    counts = torch.bincount(cid, minlength=ncx * ncy)
+    ends = torch.cumsum(counts, 0).to(torch.int32)
+    starts = ends - counts.to(torch.int32)
+    scxy = cxy.index_select(0, order)
+    scx, scy = scxy[:, 0], scxy[:, 1]
+    left = (scx - reach).clamp_(min=0)
+    right = (scx + reach).clamp_(max=ncx - 1)
+    dys = torch.arange(-reach, reach + 1, device=points.device)
+    ry = scy[None, :] + dys[:, None]  # (stencil rows, P)
+    inside = (ry >= 0) & (ry < ncy)
+    ry = ry.clamp_(0, ncy - 1).mul_(ncx)
+    start = starts[left[None, :] + ry]
+    length = torch.where(inside, ends[right[None, :] + ry] - start, 0)
+    sp = points.index_select(0, order)
+    return (order.to(torch.int32), sp[:, 0].contiguous(), sp[:, 1].contiguous(),
+            start.contiguous(), length.to(torch.int32).contiguous())
+
+
 def neighbour_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """All ordered pairs ``(i, j)``, ``i != j``, with ``|x_i - x_j| <= cutoff``.
@@ -75,32 +110,9 @@ def neighbour_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None =
     empty = torch.empty(0, dtype=torch.int32, device=device)
     if P == 0:
         return empty, empty, pts.new_empty(0), empty
-    cell = float(cutoff) / CELLS_PER_CUTOFF
-    reach = CELLS_PER_CUTOFF
-    lo = pts.min(dim=0).values
-    cxy = torch.floor((pts - lo) / cell).to(torch.int64)
-    ncx, ncy = (int(v) + 1 for v in cxy.max(dim=0).values.tolist())
-    cid = cxy[:, 0] + ncx * cxy[:, 1]
-    _, order = torch.sort(cid, stable=True)
-    order = order.to(torch.int32)  # int32 pair indices: half the memory of the build
-    counts = torch.bincount(cid, minlength=ncx * ncy)
-    ends = torch.cumsum(counts, 0)
-    starts = ends - counts
-    sx = pts[:, 0].index_select(0, order)  # coordinates in cell order
-    sy = pts[:, 1].index_select(0, order)
-    scx, scy = cxy[:, 0].index_select(0, order), cxy[:, 1].index_select(0, order)
-    left = (scx - reach).clamp_(min=0)
-    right = (scx + reach).clamp_(max=ncx - 1)
-    seg_lo, seg_len = [], []
-    for dy in range(-reach, reach + 1):  # grid rows: each a contiguous run of the order
-        ry = scy + dy
-        inside = (ry >= 0) & (ry < ncy)
-        ry = ry.clamp_(0, ncy - 1) * ncx
-        a = starts.index_select(0, left + ry)
-        seg_lo.append(a)
-        seg_len.append(torch.where(inside, ends.index_select(0, right + ry) - a, 0))
-    seg_lo = torch.stack(seg_lo, dim=1).to(torch.int32)
-    seg_len = torch.stack(seg_len, dim=1)
+    order, sx, sy, start, length = cell_runs(pts, cutoff)
+    seg_lo = start.T.contiguous()  # (P, rows): the runs of each point, contiguous
+    seg_len = length.T.to(torch.int64).contiguous()
     cut2 = cutoff * cutoff
 
     per_point = seg_len.sum(1)

@@ -144,12 +144,18 @@ def hex_sites(params: ModelParams) -> np.ndarray:
     x = a * (i + 0.5 * j)
     y = a * (math.sqrt(3.0) / 2.0) * j
     pts = np.stack([x.ravel(), y.ravel()], axis=1)
-    r = np.round(np.hypot(pts[:, 0], pts[:, 1]), 9)
-    ang = np.round(np.mod(np.arctan2(pts[:, 1], pts[:, 0]), 2 * np.pi), 9)
-    order = np.lexsort((ang, r))
+    order = nearest_first(pts)
     if order.size < params.N:  # pragma: no cover - m is generous
         raise RuntimeError("lattice too small")
     return pts[order[: params.N]]
+
+
+def nearest_first(points: np.ndarray) -> np.ndarray:
+    """Permutation ordering ``(K, 2)`` points by distance from the origin, ties broken by
+    angle (both rounded to 1e-9, so that the order is deterministic)."""
+    r = np.round(np.hypot(points[:, 0], points[:, 1]), 9)
+    ang = np.round(np.mod(np.arctan2(points[:, 1], points[:, 0]), 2 * np.pi), 9)
+    return np.lexsort((ang, r))
 
 
 def regular_ring(params: ModelParams) -> np.ndarray:

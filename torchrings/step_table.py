@@ -6,9 +6,10 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
 (bit for bit: same pairs, same slot order, same capacities) comes from two fused loops that
 ``torch.compile`` turns into one C++ (or Triton) kernel each, with static shapes:
 
-1. :func:`cell_runs` (eager, O(P)): sort the points by cell (cells of half the list
-   radius); for each point the five grid rows of its 5 x 5 stencil are five contiguous
-   runs ``start[dy] .. start[dy] + length[dy]`` of the sorted order.
+1. :func:`torchrings.neighbors.cell_runs` (eager, O(P), shared with the eager build):
+   sort the points by cell (cells of half the list radius); for each point the five grid
+   rows of its 5 x 5 stencil are five contiguous runs ``start[dy] .. start[dy] +
+   length[dy]`` of the sorted order.
 2. :func:`_count_pass` visits the ``5 x L`` candidates of every point (``L`` the longest
    run) and keeps a candidate when it is within the list radius, not the point itself,
    not a bonded neighbour, and (same ring only) within ``sigma + skin``; the keep flags of
@@ -32,8 +33,8 @@ from collections.abc import Callable
 
 import torch
 
-from .forces import INDEX_BITS, StepPairs, choose_capacity
-from .neighbors import CELLS_PER_CUTOFF, check_finite, replica_offsets, ring_of
+from .forces import INDEX_BITS, StepPairs, choose_capacity, overflow_columns
+from .neighbors import CELLS_PER_CUTOFF, cell_runs, check_finite, replica_offsets, ring_of
 
 #: Bits of one int64 word that hold keep flags (the sign bit and one more stay clear).
 WORD_BITS = 62
@@ -71,39 +72,6 @@ def word_dtype(L: int) -> torch.dtype:
 
 def word_bits(dtype: torch.dtype) -> int:
     return 30 if dtype == torch.int32 else WORD_BITS
-
-
-def cell_runs(points: torch.Tensor, radius: float
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sort ``(P, 2)`` points by cell; return ``(order, sx, sy, start, length)``.
-
-    ``order`` (int32) is the cell-sorted order, ``sx, sy`` the sorted coordinates and
-    ``start, length`` (int32, ``(ROWS, P)``, sorted order) the runs of the sorted order
-    that hold the cells of each stencil row of each point.
-    """
-    reach = CELLS_PER_CUTOFF
-    cell = float(radius) / CELLS_PER_CUTOFF
-    lo = points.min(dim=0).values
-    cxy = torch.floor((points - lo) / cell).to(torch.int64)
-    ncx, ncy = (int(v) + 1 for v in cxy.max(dim=0).values.tolist())
-    cid = cxy[:, 0] + ncx * cxy[:, 1]
-    order = torch.sort(cid, stable=True).indices
-    counts = torch.bincount(cid, minlength=ncx * ncy)
-    ends = torch.cumsum(counts, 0).to(torch.int32)
-    starts = ends - counts.to(torch.int32)
-    scxy = cxy.index_select(0, order)
-    scx, scy = scxy[:, 0], scxy[:, 1]
-    left = (scx - reach).clamp_(min=0)
-    right = (scx + reach).clamp_(max=ncx - 1)
-    dys = torch.arange(-reach, reach + 1, device=points.device)
-    ry = scy[None, :] + dys[:, None]  # (ROWS, P)
-    inside = (ry >= 0) & (ry < ncy)
-    ry = ry.clamp_(0, ncy - 1).mul_(ncx)
-    start = starts[left[None, :] + ry]
-    length = torch.where(inside, ends[right[None, :] + ry] - start, 0)
-    sp = points.index_select(0, order)
-    return (order.to(torch.int32), sp[:, 0].contiguous(), sp[:, 1].contiguous(),
-            start.contiguous(), length.to(torch.int32).contiguous())
 
 
 def _candidates(sx, sy, tagged, first, start, length, n: int, cut2: float, same2: float,
@@ -231,10 +199,6 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     fill = _compiled("fill", _fill_pass)
     main = fill(words, tagged, first, start, inverse,
                 torch.arange(P, device=order.device, dtype=torch.int32), n, 0, K0)
-    ov_rows = (counts > K0).nonzero().squeeze(1)
-    q = ov_rows.shape[0]
-    ov_slot = torch.full((P,), Q, dtype=torch.int64, device=positions.device)
-    ov_slot[ov_rows] = torch.arange(q, device=positions.device)
-    ov_rows = torch.cat([ov_rows, ov_rows.new_full((Q - q,), P)])
+    ov_rows, ov_slot = overflow_columns(counts, K0, Q)
     ov = fill(words, tagged, first, start, inverse, ov_rows.to(torch.int32), n, K0, K1)
     return StepPairs(main, ov, ov_rows, ov_slot, (K0, K1, Q))
