@@ -84,6 +84,29 @@ def test_equals_eager_build_for_replicas_and_wide_words():
     assert _compiled(_scaled(one, 0.05), p) is None
 
 
+def test_compiled_stencil_runs_follow_a_changing_cell_grid_without_recompiling():
+    """The compiled stencil runs equal the eager ones on grids of 3 sizes (the cell count
+    changes as a system moves) and compile once for them all."""
+    from torch._dynamo.utils import counters
+
+    from torchrings.neighbors import cell_sort, stencil_runs
+    from torchrings.step_table import _compiled_runs
+
+    gen = torch.Generator().manual_seed(0)
+    grids, graphs = [], []
+    for scale in (10.0, 13.0, 17.0):
+        pts = torch.rand(500, 2, generator=gen, dtype=torch.float64) * scale
+        _, _, scid, shape, starts, ends = cell_sort(pts, 2.5)
+        got = _compiled_runs(scid, shape, starts, ends)
+        want = stencil_runs(scid, shape, starts, ends)
+        for x, y in zip(got, want, strict=True):
+            assert torch.equal(x, y)
+        grids.append(tuple(shape.tolist()))
+        graphs.append(counters["stats"]["unique_graphs"])
+    assert len(set(grids)) == 3
+    assert graphs[2] == graphs[0]  # no recompilation for the new grids
+
+
 def _scaled(state, f):
     from dataclasses import replace
 
@@ -102,6 +125,35 @@ def test_compiled_simulation_builds_public_pairs_on_demand():
     assert torch.equal(a.nlist.table, b.nlist.table)
     assert torch.equal(a.pairs.table, b.pairs.table)
     assert torch.allclose(a.state.positions, b.state.positions, atol=1e-12)
+
+
+def test_step_table_pairs_give_the_full_search_energies_forces_and_tensions():
+    """``sim.pairs`` (the step table as a padded table, no search) gives the energies,
+    forces and tensions of a fresh full search, between rebuilds, for two replicas."""
+    p = ModelParams(N=120, Lambda=10.0)
+    st = tr.init_state(p, seed=4, dtype=torch.float64, replicas=2)
+    sim = tr.Simulation([p, ModelParams(N=120, Lambda=0.1)], st, seed=4)
+    sim.run(60)
+    since = 0
+    while since < 4:  # positions have moved since the table was built
+        builds = sim.nlist.n_builds
+        sim.step()
+        since = 0 if sim.nlist.n_builds != builds else since + 1
+    assert float(sim.nlist.max_displacement(sim.state.positions)) > 0.05
+    s, params = sim.state, sim.params_list
+    K0, K1, _ = sim.step_pairs.capacity
+    assert sim.pairs.table.shape == (s.positions.shape[0] * p.n, K0 + K1)
+    assert int(sim.pairs.other.sum()) > 0 and int(sim.pairs.nbr_type1.sum()) > 0
+    got = tr.energy_terms(s, params, sim.pairs)
+    want = tr.energy_terms(s, params)
+    for k in want:
+        assert float(got[k]) == pytest.approx(float(want[k]), rel=1e-12, abs=1e-12), k
+    assert float(want["core"]) > 0 and float(want["adhesion"]) > 0  # both pair terms act
+    f_got, f_want = tr.forces(s, params, sim.pairs), tr.forces(s, params)
+    assert torch.allclose(f_got, f_want, rtol=0, atol=1e-12)
+    lam_got, n_got = tr.tension_contacts(s, params, sim.pairs)
+    lam_want, n_want = tr.tension_contacts(s, params)
+    assert torch.equal(n_got, n_want) and torch.allclose(lam_got, lam_want, atol=1e-14)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -15,8 +15,9 @@ steps run back to back; the table gives the best segment (the machine may be sha
 and the JSON keeps every segment.
 
 Reported per configuration: particle-steps per second ``B N n steps / s``, ms per step,
-the rebuilds per step and the mean time of one rebuild (both measured in the timed
-segments, the rebuild time is part of the step time), peak memory (before any
+the rebuilds per step and the mean time of one rebuild (both in the best segment; the
+rebuild time is part of the step time; a segment in which the step table's capacity grew
+includes a recompilation and says so, ``capacity_changed``), peak memory (before any
 statistics), the width K0 of the step table's main part and the mean number of neighbours
 in the step table, and the compile time. The JSON also
 records the machine, the thread count, the torch version and the git commit.
@@ -184,19 +185,20 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     segments = []
     for _ in range(int(cfg["repeats"])):
         build["n"], build["s"] = 0, 0.0
+        cap = sim.step_pairs.capacity if sim.step_pairs is not None else None
         t0 = time.perf_counter()
         sim.run(steps)
         _sync(device)
         t = time.perf_counter() - t0
         segments.append({"steps": steps, "seconds": t, "builds": build["n"],
-                         "build_seconds": build["s"]})
+                         "build_seconds": build["s"],
+                         # a new capacity recompiles the compiled step and build
+                         "capacity_changed": sim.step_pairs.capacity != cap})
     best = min(segments, key=lambda s: s["seconds"])
     peak = _rss_mib()  # before the statistics below (which may search the public list)
     sp = sim.step_pairs
     listed = float(((sp.main & INDEX_MASK) < P).sum()
                    + ((sp.ov & INDEX_MASK) < P).sum()) / P  # the step table's neighbours
-    total_builds = sum(s["builds"] for s in segments)
-    total_steps = sum(s["steps"] for s in segments)
     out = dict(cfg)
     out.pop("state", None)
     out.update({
@@ -205,11 +207,12 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
         "particle_steps_per_s_median": P * steps / sorted(
             s["seconds"] for s in segments)[len(segments) // 2],
         "ms_per_step": 1e3 * best["seconds"] / steps,
-        "rebuilds_per_step": total_builds / total_steps,
-        "rebuild_ms": (1e3 * sum(s["build_seconds"] for s in segments) / total_builds
-                       if total_builds else float("nan")),
-        "rebuild_fraction": (sum(s["build_seconds"] for s in segments)
-                             / sum(s["seconds"] for s in segments)),
+        # rebuild figures of the best segment, like the rate (the others may include a
+        # recompilation for a grown capacity: see "segments")
+        "rebuilds_per_step": best["builds"] / best["steps"],
+        "rebuild_ms": (1e3 * best["build_seconds"] / best["builds"]
+                       if best["builds"] else float("nan")),
+        "rebuild_fraction": best["build_seconds"] / best["seconds"],
         "capacity_K": int(sp.capacity[0]), "step_capacity": list(sp.capacity),
         "mean_neighbours": listed,
         "skin": sim.nlist.skin, "first_step_s": first_step_s,

@@ -402,6 +402,23 @@ class StepPairs:
     def tensors(self) -> tuple[torch.Tensor, ...]:
         return (self.main, self.ov, self.ov_rows, self.ov_slot)
 
+    def pair_data(self) -> PairData:
+        """The same pairs as a padded ``(P, K0 + K1)`` :class:`PairData` (gathers only).
+
+        It holds every pair a force or energy term of MODEL.md can see (other-ring pairs
+        within the list radius, same-ring non-bonded pairs within ``sigma + skin``), so
+        :func:`forces` and :func:`energy_terms` on it equal their values on the full
+        Verlet list, at a fraction of the cost of searching that list.
+        """
+        P = self.main.shape[1]
+        K1 = self.ov.shape[0]
+        none = self.ov.new_full((K1, 1), P)
+        extra = torch.cat([self.ov, none], 1).index_select(1, self.ov_slot)  # (K1, P)
+        packed = torch.cat([self.main, extra], 0).T.contiguous()
+        code = packed >> INDEX_BITS
+        return PairData(table=(packed & INDEX_MASK).to(torch.int64), other=code > 0,
+                        nbr_type1=code == CODE_TYPE1)
+
     def prepare_eager(self, block: int, eps_adh: float, dtype: torch.dtype) -> StepPairs:
         """Per-block contiguous arrays for the eager step: ``(start, stop, idx, adh, other,
         type1)`` with the slot flags as floats (``adh = eps_adh`` on other-ring slots);

@@ -17,6 +17,7 @@ step uses a narrower table derived from the same pairs (see :mod:`torchrings.for
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -52,37 +53,66 @@ def check_finite(points: torch.Tensor) -> None:
                          "(is dt too large for the stiffness?)")
 
 
-def cell_runs(points: torch.Tensor, radius: float
+def cell_sort(points: torch.Tensor, radius: float
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                         torch.Tensor]:
+    """Sort ``(P, 2)`` points by cell (cells ``radius / CELLS_PER_CUTOFF`` wide).
+
+    Returns ``(order, sorted_points, sorted_cell, shape, starts, ends)``: the stable
+    cell-sorted order (int64), the points in that order, their cell ids (int32, row
+    major), ``shape = (ncx, ncy)`` (int64 tensor) and the first and one-past-last sorted
+    position of each cell (int32). The first half of :func:`cell_runs`.
+    """
+    cell = float(radius) / CELLS_PER_CUTOFF
+    lo = points.min(dim=0).values
+    cxy = torch.floor((points - lo) / cell).to(torch.int32)
+    shape = cxy.max(dim=0).values.to(torch.int64) + 1
+    ncx, ncy = shape.tolist()
+    if ncx * ncy >= 1 << 31:
+        raise ValueError(f"{ncx} x {ncy} cells of width {cell:g}: too many for int32 cell "
+                         "ids (are the points spread over a huge area?)")
+    cid = cxy[:, 0] + ncx * cxy[:, 1]
+    scid, order = torch.sort(cid, stable=True)
+    counts = torch.bincount(cid, minlength=ncx * ncy)
+    ends = torch.cumsum(counts, 0).to(torch.int32)
+    starts = ends - counts.to(torch.int32)
+    return order, points.index_select(0, order), scid, shape, starts, ends
+
+
+def stencil_runs(sorted_cell: torch.Tensor, shape: torch.Tensor, starts: torch.Tensor,
+                 ends: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(start, length)`` (int32, ``(2 CELLS_PER_CUTOFF + 1, P)``): the runs of the sorted
+    order that hold the cells of each stencil row of each sorted point. The second half of
+    :func:`cell_runs`; pure integer arithmetic (compiled by the compiled build)."""
+    reach = CELLS_PER_CUTOFF
+    ncx, ncy = shape[0].to(torch.int32), shape[1].to(torch.int32)
+    scy = torch.div(sorted_cell, ncx, rounding_mode="floor")
+    scx = sorted_cell - scy * ncx
+    left = (scx - reach).clamp(min=0)
+    right = torch.minimum(scx + reach, ncx - 1)
+    dys = torch.arange(-reach, reach + 1, device=sorted_cell.device, dtype=torch.int32)
+    ry = scy[None, :] + dys[:, None]  # (stencil rows, P)
+    inside = (ry >= 0) & (ry < ncy)
+    ry = torch.minimum(ry.clamp(min=0), ncy - 1) * ncx
+    start = starts[(left[None, :] + ry).to(torch.int64)]
+    length = torch.where(inside, ends[(right[None, :] + ry).to(torch.int64)] - start, 0)
+    return start, length
+
+
+def cell_runs(points: torch.Tensor, radius: float,
+              runs: Callable[..., tuple[torch.Tensor, torch.Tensor]] = stencil_runs
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sort ``(P, 2)`` points by cell; return ``(order, sx, sy, start, length)``.
 
     Cells are ``radius / CELLS_PER_CUTOFF`` wide. ``order`` (int32) is the cell-sorted
     order, ``sx, sy`` the sorted coordinates and ``start, length`` (int32,
     ``(2 CELLS_PER_CUTOFF + 1, P)``, sorted order) the runs of the sorted order that hold
-    the cells of each stencil row of each point. Used by :func:`neighbour_pairs` and by
+    the cells of each stencil row of each point (:func:`cell_sort`, then ``runs``:
+    :func:`stencil_runs` or its compiled form). Used by :func:`neighbour_pairs` and by
     the compiled build (:mod:`torchrings.step_table`).
     """
-    reach = CELLS_PER_CUTOFF
-    cell = float(radius) / CELLS_PER_CUTOFF
-    lo = points.min(dim=0).values
-    cxy = torch.floor((points - lo) / cell).to(torch.int64)
-    ncx, ncy = (int(v) + 1 for v in cxy.max(dim=0).values.tolist())
-    cid = cxy[:, 0] + ncx * cxy[:, 1]
-    order = torch.sort(cid, stable=True).indices
-    counts = torch.bincount(cid, minlength=ncx * ncy)
-    ends = torch.cumsum(counts, 0).to(torch.int32)
-    starts = ends - counts.to(torch.int32)
-    scxy = cxy.index_select(0, order)
-    scx, scy = scxy[:, 0], scxy[:, 1]
-    left = (scx - reach).clamp_(min=0)
-    right = (scx + reach).clamp_(max=ncx - 1)
-    dys = torch.arange(-reach, reach + 1, device=points.device)
-    ry = scy[None, :] + dys[:, None]  # (stencil rows, P)
-    inside = (ry >= 0) & (ry < ncy)
-    ry = ry.clamp_(0, ncy - 1).mul_(ncx)
-    start = starts[left[None, :] + ry]
-    length = torch.where(inside, ends[right[None, :] + ry] - start, 0)
-    sp = points.index_select(0, order)
+    order, sp, scid, shape, starts, ends = cell_sort(points, radius)
+    start, length = runs(scid, shape, starts, ends)
     return (order.to(torch.int32), sp[:, 0].contiguous(), sp[:, 1].contiguous(),
             start.contiguous(), length.to(torch.int32).contiguous())
 

@@ -13,7 +13,6 @@ from .forces import (
     StepPairs,
     as_param_list,
     coefficients,
-    pair_data,
     step_constants,
     step_pairs,
 )
@@ -106,11 +105,15 @@ class Simulation:
     # ------------------------------------------------------------------ neighbours
     @property
     def pairs(self) -> PairData | None:
-        """The padded neighbour table of the last build with its flags (for the public
-        force and energy functions, e.g. ``energy_terms(sim.state, params, sim.pairs)``)."""
+        """The pairs of the step's table as a padded table with its flags (for the public
+        force and energy functions, e.g. ``energy_terms(sim.state, params, sim.pairs)``).
+
+        Derived from :attr:`step_pairs` by gathers, without a search: it lacks only the
+        same-ring pairs beyond ``sigma + skin``, which no term acts on. The full Verlet
+        list is ``sim.nlist`` (``sim.nlist.ensure_pairs()`` searches it in compiled mode).
+        """
         if self._pairs is None and self.step_pairs is not None:
-            self.nlist.ensure_pairs()
-            self._pairs = pair_data(self.nlist.table, self.state.types, self.state.n_per_ring)
+            self._pairs = self.step_pairs.pair_data()
         return self._pairs
 
     def rebuild_neighbours(self) -> None:

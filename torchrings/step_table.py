@@ -34,7 +34,14 @@ from collections.abc import Callable
 import torch
 
 from .forces import INDEX_BITS, StepPairs, choose_capacity, overflow_columns
-from .neighbors import CELLS_PER_CUTOFF, cell_runs, check_finite, replica_offsets, ring_of
+from .neighbors import (
+    CELLS_PER_CUTOFF,
+    cell_runs,
+    check_finite,
+    replica_offsets,
+    ring_of,
+    stencil_runs,
+)
 
 #: Bits of one int64 word that hold keep flags (the sign bit and one more stay clear).
 WORD_BITS = 62
@@ -94,7 +101,10 @@ def _candidates(sx, sy, tagged, first, start, length, n: int, cut2: float, same2
     gap = (j - i).abs()
     bonded = (gap == 1) | (gap == n - 1)
     me = cand == torch.arange(P, device=sx.device, dtype=torch.int32)
-    return valid & (r2 <= cut2) & ((~same) | ((r2 <= same2) & ~me & ~bonded)), b
+    # one threshold per candidate, so that r2 is used once and stays in a register
+    # (two uses made inductor write the (ROWS, L, P) r2 to memory and read it back)
+    limit = torch.where(same, torch.where(me | bonded, -1.0, min(same2, cut2)), cut2)
+    return valid & (r2 <= limit), b
 
 
 def _count_pass(sx, sy, tagged, first, start, length, n: int, cut2: float, same2: float,
@@ -158,6 +168,17 @@ def _compiled(name: str, fn: Callable) -> Callable:
     return _COMPILED[name]
 
 
+def _compiled_runs(sorted_cell: torch.Tensor, shape: torch.Tensor, starts: torch.Tensor,
+                   ends: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Compiled :func:`~torchrings.neighbors.stencil_runs`; the number of cells varies as
+    the system moves, so that dimension is dynamic (no recompilation)."""
+    import torch._dynamo
+
+    torch._dynamo.mark_dynamic(starts, 0)
+    torch._dynamo.mark_dynamic(ends, 0)
+    return _compiled("runs", stencil_runs)(sorted_cell, shape, starts, ends)
+
+
 def run_length(length: torch.Tensor) -> int | None:
     """``L`` for the candidate passes (the longest run, rounded up), or None when a run
     is longer than one word holds (then the eager build is used)."""
@@ -182,7 +203,7 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     if n_systems > 1:
         pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
     check_finite(pts)
-    order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius)
+    order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius, _compiled_runs)
     L = run_length(length)
     if L is None:
         return None
