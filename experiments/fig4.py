@@ -45,14 +45,15 @@ def curves(jobs: list) -> list[tuple]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=Path, default=Path("outputs/fig4"))
+    ap.add_argument("--runs", type=Path, nargs="+", default=[Path("outputs/fig4")],
+                    help="output folders of the sweeps (several allowed)")
     ap.add_argument("--out", type=Path, default=HERE)
     ap.add_argument("--t-min", type=float, default=10.0)
     ap.add_argument("--t-max", type=float, default=None)
     a = ap.parse_args()
-    jobs = find_jobs(a.runs)
+    jobs = [job for runs in a.runs for job in find_jobs(runs)]
     if not jobs:
-        raise SystemExit(f"no jobs under {a.runs}")
+        raise SystemExit(f"no jobs under {' '.join(map(str, a.runs))}")
     a.out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(14, 9))
     FigureCanvasAgg(fig)

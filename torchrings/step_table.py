@@ -6,10 +6,11 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
 (bit for bit: same pairs, same slot order, same capacities) comes from two fused loops that
 ``torch.compile`` turns into one C++ (or Triton) kernel each, with static shapes:
 
-1. :func:`torchrings.neighbors.cell_runs` (eager, O(P), shared with the eager build):
-   sort the points by cell (cells of half the list radius); for each point the five grid
-   rows of its 5 x 5 stencil are five contiguous runs ``start[dy] .. start[dy] +
-   length[dy]`` of the sorted order.
+1. :func:`torchrings.neighbors.cell_runs` (O(P), shared with the eager build): sort the
+   points by cell (cells of half the list radius; the sort is eager), then, compiled with
+   a dynamic number of cells (:func:`_compiled_runs`), the five grid rows of each point's
+   5 x 5 stencil as five contiguous runs ``start[dy] .. start[dy] + length[dy]`` of the
+   sorted order.
 2. :func:`_count_pass` visits the ``5 x L`` candidates of every point (``L`` the longest
    run) and keeps a candidate when it is within the list radius, not the point itself,
    not a bonded neighbour, and (same ring only) within ``sigma + skin``; the keep flags of
@@ -22,7 +23,8 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
 
 Only the rebuild syncs with the host (``L`` and the capacities are chosen there), as the
 eager build does. The compiled passes are shared per process; the count pass compiles
-once per ``(P, L)`` and the fill pass once per ``(P, K0)`` and ``(Q, K1)``. ``L`` is
+once per ``(P, L)``, the stencil runs once per ``P`` and the fill pass once per
+``(P, K0)`` and ``(Q, K1)``. ``L`` is
 rounded up so that it rarely changes, and the capacities only grow.
 """
 
