@@ -28,8 +28,8 @@ SPEED_MARGIN = 1.5
 #: Default Verlet skin (sigma units): a tradeoff of list width against rebuild rate.
 #: Measured (benchmarks/RESULTS.md, 10^4 rings, dense, Lambda = 10): the fastest particles
 #: move ~0.17 sigma a step, so at skin 0.4 the list is rebuilt every ~6 steps, at 1.0
-#: every ~20; 1.0 gave the fastest eager step; with the cheaper compiled rebuild of
-#: 2026-12-15 a compiled step is 10-15% faster at 0.8 (RESULTS.md, "Latest").
+#: every ~20; 1.0 gave the fastest eager and compiled steps (re-checked against 0.8 on
+#: 2026-12-15 with the cheaper compiled rebuild: RESULTS.md, "Latest").
 DEFAULT_SKIN = 1.0
 
 
