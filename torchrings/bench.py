@@ -185,7 +185,7 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     segments = []
     for _ in range(int(cfg["repeats"])):
         build["n"], build["s"] = 0, 0.0
-        cap = sim.step_pairs.capacity if sim.step_pairs is not None else None
+        cap = sim.step_pairs.capacity  # built by the first step
         t0 = time.perf_counter()
         sim.run(steps)
         _sync(device)

@@ -368,6 +368,14 @@ INDEX_BITS = 29
 INDEX_MASK = (1 << INDEX_BITS) - 1
 
 
+def unpack_slots(pk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(index, other, type1)`` of packed :class:`StepPairs` slots: the neighbour index
+    (the sentinel ``P`` for an unused slot), whether it is another ring's particle, and
+    whether that ring is of type 1."""
+    code = pk >> INDEX_BITS
+    return pk & INDEX_MASK, code > 0, code == CODE_TYPE1
+
+
 @dataclass
 class StepPairs:
     """The neighbour table of the step: narrow, transposed, split into main and overflow.
@@ -414,10 +422,8 @@ class StepPairs:
         K1 = self.ov.shape[0]
         none = self.ov.new_full((K1, 1), P)
         extra = torch.cat([self.ov, none], 1).index_select(1, self.ov_slot)  # (K1, P)
-        packed = torch.cat([self.main, extra], 0).T.contiguous()
-        code = packed >> INDEX_BITS
-        return PairData(table=(packed & INDEX_MASK).to(torch.int64), other=code > 0,
-                        nbr_type1=code == CODE_TYPE1)
+        idx, other, type1 = unpack_slots(torch.cat([self.main, extra], 0).T.contiguous())
+        return PairData(table=idx.to(torch.int64), other=other, nbr_type1=type1)
 
     def prepare_eager(self, block: int, eps_adh: float, dtype: torch.dtype) -> StepPairs:
         """Per-block contiguous arrays for the eager step: ``(start, stop, idx, adh, other,
@@ -427,10 +433,10 @@ class StepPairs:
         out = []
 
         def pack(pk, a, b):
-            code = pk >> INDEX_BITS
-            other = (code > 0).to(dtype)
-            return (a, b, (pk & INDEX_MASK).reshape(-1).contiguous(), other * eps_adh, other,
-                    (code == CODE_TYPE1).to(dtype))
+            idx, other, type1 = unpack_slots(pk)
+            other = other.to(dtype)
+            return (a, b, idx.reshape(-1).contiguous(), other * eps_adh, other,
+                    type1.to(dtype))
 
         for a in range(0, P, block):
             b = min(a + block, P)
