@@ -85,6 +85,25 @@ def raise_recompile_limit() -> None:
             setattr(cfg, name, RECOMPILE_LIMIT)
 
 
+def compile_options() -> dict[str, object]:
+    """Inductor options of every torchrings kernel (the step and the table passes).
+
+    - ``assert_indirect_indexing=False``: the tables are built in range, so the
+      generated code skips a bounds check per gather.
+    - ``realize_reads_threshold``: inductor writes an intermediate that is read more
+      than 4 times to memory (default). In the step's pair loop that is ``r2`` (read by
+      the core, adhesion and contact tests and by ``rsqrt``): a ``(K0, P)`` buffer
+      written and read back, and every coordinate gathered twice. 16 keeps it in a
+      register (one pass, two gathers per slot; same arithmetic, same results).
+    """
+    import torch._inductor.config as inductor_config
+
+    options: dict[str, object] = {"assert_indirect_indexing": False}
+    if hasattr(inductor_config, "realize_reads_threshold"):
+        options["realize_reads_threshold"] = 16
+    return options
+
+
 def compiled_step() -> Callable:
     """``torch.compile(fused_step, dynamic=False)``, created once per process.
 
@@ -95,8 +114,6 @@ def compiled_step() -> Callable:
     fn = _COMPILED.get("step")
     if fn is None:
         raise_recompile_limit()
-        # the table is built in range: no per-gather bounds check in the generated code
-        fn = torch.compile(fused_step, dynamic=False,
-                           options={"assert_indirect_indexing": False})
+        fn = torch.compile(fused_step, dynamic=False, options=compile_options())
         _COMPILED["step"] = fn
     return fn

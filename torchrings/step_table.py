@@ -162,11 +162,10 @@ _COMPILED: dict[str, Callable] = {}
 def _compiled(name: str, fn: Callable) -> Callable:
     """One ``torch.compile`` per pass and process (shared by every simulation)."""
     if name not in _COMPILED:
-        from .integrate import raise_recompile_limit
+        from .integrate import compile_options, raise_recompile_limit
 
         raise_recompile_limit()
-        _COMPILED[name] = torch.compile(fn, dynamic=False,
-                                        options={"assert_indirect_indexing": False})
+        _COMPILED[name] = torch.compile(fn, dynamic=False, options=compile_options())
     return _COMPILED[name]
 
 
