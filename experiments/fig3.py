@@ -4,7 +4,10 @@ and the binodals c_in, c_out vs 1/Lambda and vs Pe.
 Reads the jobs of ``+experiment=fig3`` (mixed starts) and ``+experiment=fig3_segregated``
 (segregated starts, used where the paper uses them: Pe <= 0.2 and Lambda > 1), under
 ``outputs/fig3`` by default. Steady-state values are means over ``t >= --t-min``
-(default: the second half of each run) with a blocking error bar. Writes
+(default: the second half of each run) with a blocking error bar; runs of several
+seeds (``seed=...`` jobs) are averaged. Where both starts were run at one (Pe, Lambda),
+the other start is drawn too (open markers, ``gamma_other_start`` in the CSV): a mixed
+start approaches the steady state from above, a segregated one from below. Writes
 ``experiments/fig3/fig3.png`` and ``fig3.csv``.
 """
 
@@ -23,21 +26,26 @@ from torchrings.analysis import steady_state_mean
 from torchrings.sweep import find_jobs
 
 HERE = Path(__file__).parent / "fig3"
+OBSERVABLES = ("gamma", "c_in", "c_out")
 
 
 def steady_points(runs: Path, t_min: float | None) -> list[dict]:
-    """One row per (job, replica): Pe, Lambda, init and the steady-state observables."""
+    """One row per (job, replica): Pe, Lambda, init, seed and the steady-state observables."""
     rows = []
     for job in find_jobs(runs):
         cfg = job.config
-        traj = read_trajectory(job.path)
+        try:
+            traj = read_trajectory(job.path)
+        except FileNotFoundError:  # a job that has not written its first segment yet
+            print(f"skipping {job.path}: no trajectory yet")
+            continue
         lams = cfg.get("replica_Lambda") or [cfg["Lambda"]] * int(cfg["replicas"])
         t = traj.observables["gamma"]["time"]
         t0 = t_min if t_min is not None else 0.5 * t[-1]
         for b, lam in enumerate(lams):
             row = {"Pe": float(cfg["Pe"]), "Lambda": float(lam), "init": cfg["init"],
-                   "t_final": float(t[-1])}
-            for name in ("gamma", "c_in", "c_out"):
+                   "seed": int(cfg.get("seed", 0)) + b, "t_final": float(t[-1])}
+            for name in OBSERVABLES:
                 v = traj.observables[name]["value"]
                 v = v if v.ndim == 1 else v[:, b]
                 s = steady_state_mean(v, t, t_min=t0)
@@ -46,17 +54,45 @@ def steady_points(runs: Path, t_min: float | None) -> list[dict]:
     return rows
 
 
-def choose(rows: list[dict], seg_pe_max: float) -> list[dict]:
-    """The paper's choice of start: segregated for Pe <= seg_pe_max and Lambda > 1."""
-    out = {}
+def aggregate(rows: list[dict]) -> list[dict]:
+    """Average the seeds of each (Pe, Lambda, init): the mean of the runs' means, with
+    the larger of two error bars, the seeds' spread (``std / sqrt(n)``, n >= 2) and the
+    runs' own blocking errors combined (``sqrt(sum err^2) / n``)."""
+    groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        want_seg = r["Pe"] <= seg_pe_max and r["Lambda"] > 1
-        key = (r["Pe"], r["Lambda"])
-        if (r["init"] == "segregated") == want_seg or key not in out:
-            if key in out and (out[key]["init"] == "segregated") == want_seg:
-                continue
-            out[key] = r
-    return sorted(out.values(), key=lambda r: (r["Pe"], r["Lambda"]))
+        groups.setdefault((r["Pe"], r["Lambda"], r["init"]), []).append(r)
+    out = []
+    for (pe, lam, init), rs in sorted(groups.items()):
+        n = len(rs)
+        row = {"Pe": pe, "Lambda": lam, "init": init, "n_seeds": n,
+               "t_final": min(r["t_final"] for r in rs)}
+        for name in OBSERVABLES:
+            v = np.array([r[name] for r in rs])
+            e = np.array([r[f"{name}_err"] for r in rs])
+            spread = float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+            row[name] = float(v.mean())
+            row[f"{name}_err"] = max(spread, float(np.sqrt((e * e).sum()) / n))
+        out.append(row)
+    return out
+
+
+def choose(rows: list[dict], seg_pe_max: float) -> list[dict]:
+    """The paper's choice of start, segregated for Pe <= seg_pe_max and Lambda > 1, one
+    row per (Pe, Lambda) from :func:`aggregate`'s rows (the other start if the chosen one
+    was not run). Where the other start was run too, its gamma is kept beside it
+    (``gamma_other_start``): the two starts bracket the steady state from both sides."""
+    by_key: dict[tuple, dict[str, dict]] = {}
+    for r in rows:
+        by_key.setdefault((r["Pe"], r["Lambda"]), {})[r["init"]] = r
+    out = []
+    for (pe, lam), starts in sorted(by_key.items()):
+        want = "segregated" if pe <= seg_pe_max and lam > 1 else "mixed"
+        row = dict(starts.get(want) or next(iter(starts.values())))
+        other = [s for k, s in starts.items() if k != row["init"]]
+        row["gamma_other_start"] = other[0]["gamma"] if other else float("nan")
+        row["gamma_other_start_err"] = other[0]["gamma_err"] if other else float("nan")
+        out.append(row)
+    return out
 
 
 def main() -> None:
@@ -66,7 +102,7 @@ def main() -> None:
     ap.add_argument("--t-min", type=float, default=None)
     ap.add_argument("--seg-pe-max", type=float, default=0.2)
     a = ap.parse_args()
-    rows = choose(steady_points(a.runs, a.t_min), a.seg_pe_max)
+    rows = choose(aggregate(steady_points(a.runs, a.t_min)), a.seg_pe_max)
     if not rows:
         raise SystemExit(f"no jobs under {a.runs}")
     a.out.mkdir(parents=True, exist_ok=True)
@@ -77,12 +113,19 @@ def main() -> None:
     ax = fig.subplots(2, 2)
     for pe in pes:
         sel = [r for r in rows if r["Pe"] == pe]
-        ax[0, 0].errorbar([r["Lambda"] for r in sel], [r["gamma"] for r in sel],
-                          yerr=[r["gamma_err"] for r in sel], marker="o", capsize=2,
-                          label=f"Pe = {pe:g}")
+        line = ax[0, 0].errorbar([r["Lambda"] for r in sel], [r["gamma"] for r in sel],
+                                 yerr=[r["gamma_err"] for r in sel], marker="o", capsize=2,
+                                 label=f"Pe = {pe:g}")
+        alt = [r for r in sel if np.isfinite(r["gamma_other_start"])]
+        if alt:  # the other start: open markers, same colour
+            ax[0, 0].errorbar([r["Lambda"] for r in alt], [r["gamma_other_start"] for r in alt],
+                              yerr=[r["gamma_other_start_err"] for r in alt], marker="o",
+                              mfc="none", ls=":", capsize=2, color=line[0].get_color())
     ax[0, 0].set_xscale("log")
     ax[0, 0].set_xlabel(r"$\Lambda$")
     ax[0, 0].set_ylabel(r"steady-state $\langle\gamma\rangle$")
+    ax[0, 0].set_title("filled: the paper's start (mixed; segregated for low Pe, "
+                       "Lambda > 1); open: the other start", fontsize=8)
     ax[0, 0].legend(frameon=False)
     grid = np.full((len(pes), len(lams)), np.nan)
     for r in rows:
@@ -121,6 +164,11 @@ def main() -> None:
         mono = all(np.diff(g) <= 0)
         print(f"Pe = {pe:g}: gamma(Lambda) = {np.round(g, 3).tolist()} "
               f"{'monotonically decreasing' if mono else 'NOT monotonic'}")
+        alt = [(r["Lambda"], r["gamma_other_start"]) for r in rows
+               if r["Pe"] == pe and np.isfinite(r["gamma_other_start"])]
+        if alt:
+            print("         other start: " + ", ".join(f"Lambda {lam:g}: {g:.3f}"
+                                                       for lam, g in alt))
 
 
 if __name__ == "__main__":

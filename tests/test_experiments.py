@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_module
 
@@ -18,6 +19,15 @@ TINY = ["N=12", "t_max=0.04", "log_every=0.01", "frame_every=0.02", "snapshot_ev
         "checkpoint_every=0.02", "progress_every=1000"]
 ANALYSIS = {"fig2": "fig2.py", "fig3": "fig3.py", "fig3_segregated": "fig3.py",
             "fig4": "fig4.py", "fig4_ratio": "fig4.py"}
+
+
+def _load_script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def test_every_experiment_has_an_analysis_script() -> None:
@@ -67,13 +77,40 @@ def test_experiment_runs_tiny_and_analyses(name: str, tmp_path: Path) -> None:
 def test_fig4_curves_split_replicas_by_pe() -> None:
     """A job whose replicas run different Pe (``replica_Pe``) gives one curve per Pe with
     that Pe's replicas; a plain job gives one curve with all of them."""
-    import importlib.util
     from types import SimpleNamespace
 
-    spec = importlib.util.spec_from_file_location("fig4", ROOT / "experiments" / "fig4.py")
-    fig4 = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fig4)
+    fig4 = _load_script("fig4")
     mixed = SimpleNamespace(config={"Pe": 0.4, "replicas": 4, "replica_Pe": [0.8, 0.2, 0.8, 0.4]})
     plain = SimpleNamespace(config={"Pe": 0.4, "replicas": 2, "replica_Pe": None})
     got = [(c[1], c[2]) for c in fig4.curves([mixed, plain])]
     assert got == [(0.2, [1]), (0.4, [3]), (0.8, [0, 2]), (0.4, [0, 1])]
+
+
+def test_fig3_averages_seeds_and_keeps_the_other_start() -> None:
+    """Seeds of one (Pe, Lambda, start) are averaged with the seeds' spread as error bar;
+    the paper's start is chosen and the other start is kept beside it."""
+    fig3 = _load_script("fig3")
+
+    def row(pe, lam, init, seed, g, err=0.01):
+        return {"Pe": pe, "Lambda": lam, "init": init, "seed": seed, "t_final": 1000.0,
+                **{name: g for name in fig3.OBSERVABLES},
+                **{f"{name}_err": err for name in fig3.OBSERVABLES}}
+
+    rows = [row(0.4, 2.0, "mixed", 0, 0.4), row(0.4, 2.0, "mixed", 100, 0.6),
+            row(0.4, 2.0, "segregated", 0, 0.1),
+            row(0.1, 2.0, "mixed", 0, 0.7), row(0.1, 2.0, "segregated", 0, 0.1, err=0.02),
+            row(0.1, 0.5, "mixed", 0, 0.69)]
+    agg = fig3.aggregate(rows)
+    mixed = next(r for r in agg if (r["Pe"], r["Lambda"], r["init"]) == (0.4, 2.0, "mixed"))
+    assert mixed["n_seeds"] == 2
+    assert mixed["gamma"] == pytest.approx(0.5)
+    assert mixed["gamma_err"] == pytest.approx(0.1)  # std 0.1414 / sqrt(2), not 0.01
+    got = {(r["Pe"], r["Lambda"]): r for r in fig3.choose(agg, seg_pe_max=0.2)}
+    assert len(got) == 3
+    assert got[(0.4, 2.0)]["init"] == "mixed"
+    assert got[(0.4, 2.0)]["gamma_other_start"] == pytest.approx(0.1)
+    assert got[(0.1, 2.0)]["init"] == "segregated"
+    assert got[(0.1, 2.0)]["gamma"] == pytest.approx(0.1)
+    assert got[(0.1, 2.0)]["gamma_other_start"] == pytest.approx(0.7)
+    assert got[(0.1, 0.5)]["init"] == "mixed"
+    assert np.isnan(got[(0.1, 0.5)]["gamma_other_start"])
