@@ -7,7 +7,9 @@ Reads the jobs of ``+experiment=fig3`` (mixed starts) and ``+experiment=fig3_seg
 (default: the second half of each run) with a blocking error bar; runs of several
 seeds (``seed=...`` jobs) are averaged. Where both starts were run at one (Pe, Lambda),
 the other start is drawn too (open markers, ``gamma_other_start`` in the CSV): a mixed
-start approaches the steady state from above, a segregated one from below. Writes
+start approaches the steady state from above, a segregated one from below. Each point
+also gets ``gamma_drift``, the change of gamma between the two halves of its averaging
+window; the script lists the points that still move. Writes
 ``experiments/fig3/fig3.png`` and ``fig3.csv``.
 """
 
@@ -27,6 +29,9 @@ from torchrings.sweep import find_jobs
 
 HERE = Path(__file__).parent / "fig3"
 OBSERVABLES = ("gamma", "c_in", "c_out")
+#: A point counts as steady when its gamma moved less than this between the two halves
+#: of the averaging window (``gamma_drift`` in the CSV).
+STEADY_DRIFT = 0.02
 
 
 def steady_points(runs: Path, t_min: float | None) -> list[dict]:
@@ -50,8 +55,19 @@ def steady_points(runs: Path, t_min: float | None) -> list[dict]:
                 v = v if v.ndim == 1 else v[:, b]
                 s = steady_state_mean(v, t, t_min=t0)
                 row[name], row[f"{name}_err"] = s.mean, s.stderr
+            g = traj.observables["gamma"]["value"]
+            g = g if g.ndim == 1 else g[:, b]
+            row["gamma_drift"] = drift(g, t, t0)
             rows.append(row)
     return rows
+
+
+def drift(y: np.ndarray, t: np.ndarray, t0: float) -> float:
+    """Mean of ``y`` over the second half of the window ``t >= t0`` minus its mean over
+    the first half: how far the series still moves (0 in a steady state)."""
+    mid = 0.5 * (t0 + t[-1])
+    late, early = y[t >= mid], y[(t >= t0) & (t < mid)]
+    return float(np.nanmean(late) - np.nanmean(early)) if late.size and early.size else 0.0
 
 
 def aggregate(rows: list[dict]) -> list[dict]:
@@ -72,6 +88,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
             spread = float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
             row[name] = float(v.mean())
             row[f"{name}_err"] = max(spread, float(np.sqrt((e * e).sum()) / n))
+        row["gamma_drift"] = float(np.mean([r["gamma_drift"] for r in rs]))
         out.append(row)
     return out
 
@@ -166,6 +183,10 @@ def main() -> None:
               f"{'monotonically decreasing' if mono else 'NOT monotonic'}")
         alt = [(r["Lambda"], r["gamma_other_start"]) for r in rows
                if r["Pe"] == pe and np.isfinite(r["gamma_other_start"])]
+        moving = [f"Lambda {r['Lambda']:g} ({r['gamma_drift']:+.3f})" for r in rows
+                  if r["Pe"] == pe and abs(r["gamma_drift"]) > STEADY_DRIFT]
+        if moving:
+            print(f"         still moving (|drift| > {STEADY_DRIFT}): " + ", ".join(moving))
         if alt:
             print("         other start: " + ", ".join(f"Lambda {lam:g}: {g:.3f}"
                                                        for lam, g in alt))

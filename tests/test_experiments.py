@@ -93,6 +93,7 @@ def test_fig3_averages_seeds_and_keeps_the_other_start() -> None:
 
     def row(pe, lam, init, seed, g, err=0.01):
         return {"Pe": pe, "Lambda": lam, "init": init, "seed": seed, "t_final": 1000.0,
+                "gamma_drift": -0.01 * seed,
                 **{name: g for name in fig3.OBSERVABLES},
                 **{f"{name}_err": err for name in fig3.OBSERVABLES}}
 
@@ -105,6 +106,7 @@ def test_fig3_averages_seeds_and_keeps_the_other_start() -> None:
     assert mixed["n_seeds"] == 2
     assert mixed["gamma"] == pytest.approx(0.5)
     assert mixed["gamma_err"] == pytest.approx(0.1)  # std 0.1414 / sqrt(2), not 0.01
+    assert mixed["gamma_drift"] == pytest.approx(-0.5)  # mean of 0 and -1
     got = {(r["Pe"], r["Lambda"]): r for r in fig3.choose(agg, seg_pe_max=0.2)}
     assert len(got) == 3
     assert got[(0.4, 2.0)]["init"] == "mixed"
@@ -114,3 +116,11 @@ def test_fig3_averages_seeds_and_keeps_the_other_start() -> None:
     assert got[(0.1, 2.0)]["gamma_other_start"] == pytest.approx(0.7)
     assert got[(0.1, 0.5)]["init"] == "mixed"
     assert np.isnan(got[(0.1, 0.5)]["gamma_other_start"])
+
+
+def test_fig3_drift_is_zero_when_flat_and_measures_a_trend() -> None:
+    fig3 = _load_script("fig3")
+    t = np.linspace(0.0, 1000.0, 1001)
+    assert fig3.drift(np.full_like(t, 0.7), t, 500.0) == pytest.approx(0.0)
+    # y = -1e-4 t over [500, 1000]: the late half's mean is 250 * 1e-4 below the early one
+    assert fig3.drift(-1e-4 * t, t, 500.0) == pytest.approx(-0.025, abs=2e-4)
