@@ -34,8 +34,10 @@ OBSERVABLES = ("gamma", "c_in", "c_out")
 STEADY_DRIFT = 0.02
 
 
-def steady_points(runs: Path, t_min: float | None) -> list[dict]:
-    """One row per (job, replica): Pe, Lambda, init, seed and the steady-state observables."""
+def steady_points(runs: Path, t_min: float | None, t_max: float | None = None
+                  ) -> list[dict]:
+    """One row per (job, replica): Pe, Lambda, init, seed and the steady-state observables
+    over ``t_min <= t <= t_max`` (defaults: the second half of the run up to its end)."""
     rows = []
     for job in find_jobs(runs):
         cfg = job.config
@@ -46,16 +48,18 @@ def steady_points(runs: Path, t_min: float | None) -> list[dict]:
             continue
         lams = cfg.get("replica_Lambda") or [cfg["Lambda"]] * int(cfg["replicas"])
         t = traj.observables["gamma"]["time"]
+        keep = t <= t_max if t_max is not None else np.ones(t.shape, dtype=bool)
+        t = t[keep]
         t0 = t_min if t_min is not None else 0.5 * t[-1]
         for b, lam in enumerate(lams):
             row = {"Pe": float(cfg["Pe"]), "Lambda": float(lam), "init": cfg["init"],
                    "seed": int(cfg.get("seed", 0)) + b, "t_final": float(t[-1])}
             for name in OBSERVABLES:
-                v = traj.observables[name]["value"]
+                v = traj.observables[name]["value"][keep]
                 v = v if v.ndim == 1 else v[:, b]
                 s = steady_state_mean(v, t, t_min=t0)
                 row[name], row[f"{name}_err"] = s.mean, s.stderr
-            g = traj.observables["gamma"]["value"]
+            g = traj.observables["gamma"]["value"][keep]
             g = g if g.ndim == 1 else g[:, b]
             row["gamma_drift"] = drift(g, t, t0)
             rows.append(row)
@@ -116,10 +120,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=Path("outputs/fig3"))
     ap.add_argument("--out", type=Path, default=HERE)
-    ap.add_argument("--t-min", type=float, default=None)
+    ap.add_argument("--t-min", type=float, default=None,
+                    help="start of the averaging window (default: half of its end)")
+    ap.add_argument("--t-max", type=float, default=None,
+                    help="end of the averaging window (default: each run's end); a common "
+                         "--t-max compares runs of different lengths at the same time")
     ap.add_argument("--seg-pe-max", type=float, default=0.2)
     a = ap.parse_args()
-    rows = choose(aggregate(steady_points(a.runs, a.t_min)), a.seg_pe_max)
+    if a.t_min is not None and a.t_max is not None and a.t_min >= a.t_max:
+        ap.error(f"--t-min {a.t_min:g} must be below --t-max {a.t_max:g}")
+    rows = choose(aggregate(steady_points(a.runs, a.t_min, a.t_max)), a.seg_pe_max)
     if not rows:
         raise SystemExit(f"no jobs under {a.runs}")
     a.out.mkdir(parents=True, exist_ok=True)
