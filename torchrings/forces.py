@@ -610,25 +610,34 @@ def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: tuple
     return f[0], f[1], n1, na
 
 
-def step_force(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
-               lam_rows: torch.Tensor, k: tuple) -> torch.Tensor:
-    """Total force ``(R, n, 2)`` of MODEL.md on positions ``x`` (the step's hot path).
+def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
+                      lam_rows: torch.Tensor, k: tuple
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Total force of MODEL.md on positions ``x`` ``(R, n, 2)`` (the step's hot path), as
+    planes ``(x, y, F_x, F_y)``, each ``(R, n)`` (see :func:`step_force`).
 
     ``sp`` is :meth:`StepPairs.tensors` (all particles at once: the form for
     ``torch.compile``) or a :class:`StepPairs` prepared with
     :meth:`StepPairs.prepare_eager` (blocks of particles, so that the temporaries stay
     in cache). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
     Lambda_{aM}`` of each ring.
+
+    The coordinates are copied once into contiguous planes laid out as
+    ``[n pad | P particles | sentinel | n pad]``: the pair gathers read them from the
+    particles on (the sentinel at index ``P``), and a ring neighbour ``i -/+ 1`` is an
+    affine shift of the same plane (``i + n - 1`` or ``i - n + 1`` at the ring's ends,
+    chosen by a mask) rather than a ``torch.roll``, so that the compiled per-ring loop
+    vectorizes. The pads are never selected.
     """
     R, n, _ = x.shape
     P = R * n
-    xx = x[..., 0]
-    yy = x[..., 1]
-    xs = torch.cat([xx.reshape(-1), xx.new_full((1,), SENTINEL_COORD)])
-    ys = torch.cat([yy.reshape(-1), yy.new_full((1,), SENTINEL_COORD)])
+    pad = x.new_zeros(n)
+    sentinel = x.new_full((1,), SENTINEL_COORD)
+    xb = torch.cat([pad, x[..., 0].reshape(-1), sentinel, pad])
+    yb = torch.cat([pad, x[..., 1].reshape(-1), sentinel, pad])
+    xs, ys = xb[n:], yb[n:]  # (P + 1 + n,): particle i at i, the sentinel at P
     if isinstance(sp, StepPairs):  # eager: blocks of particles, then the overflow columns
         fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
-        n1, na = n1.view(R, n), na.view(R, n)
     else:  # all at once (the form for torch.compile)
         main, ov, ov_rows, ov_slot = sp
         fx, fy, n1, na = pair_block(xs, ys, xs[:P], ys[:P], main, k)
@@ -636,10 +645,22 @@ def step_force(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
         zero = ox.new_zeros(1)
         fx = fx + _take(torch.cat([ox, zero]), ov_slot)
         fy = fy + _take(torch.cat([oy, zero]), ov_slot)
-        n1 = (n1 + _take(torch.cat([o1, zero]), ov_slot)).view(R, n)
-        na = (na + _take(torch.cat([oa, zero]), ov_slot)).view(R, n)
-    fpx = -k[6] * fx.view(R, n)  # F_i = sum (eps/sigma)(1/r - 1/sigma)(x_i - x_k)
-    fpy = -k[6] * fy.view(R, n)
+        n1 = n1 + _take(torch.cat([o1, zero]), ov_slot)
+        na = na + _take(torch.cat([oa, zero]), ov_slot)
+    fx, fy, n1, na = fx.view(R, n), fy.view(R, n), n1.view(R, n), na.view(R, n)
+
+    def shifted(plane: torch.Tensor, offset: int) -> torch.Tensor:  # plane[i + offset]
+        return plane[n + offset:n + offset + P].view(R, n)
+
+    pos = torch.arange(n, device=x.device)
+    first, last = (pos == 0)[None, :], (pos == n - 1)[None, :]
+    xx, yy = shifted(xb, 0), shifted(yb, 0)
+    xp = torch.where(first, shifted(xb, n - 1), shifted(xb, -1))  # particle i - 1
+    yp = torch.where(first, shifted(yb, n - 1), shifted(yb, -1))
+    xn = torch.where(last, shifted(xb, 1 - n), shifted(xb, 1))  # particle i + 1
+    yn = torch.where(last, shifted(yb, 1 - n), shifted(yb, 1))
+    fpx = -k[6] * fx  # F_i = sum (eps/sigma)(1/r - 1/sigma)(x_i - x_k)
+    fpy = -k[6] * fy
     # wall and the contact-averaged tension
     rn = torch.sqrt(xx * xx + yy * yy)
     wall = (k[10] - rn <= k[11]).to(x.dtype)
@@ -647,24 +668,31 @@ def step_force(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     count = na + wall
     lam = torch.where(count > 0, total / count.clamp(min=1.0), 0.0)
     wf = -k[12] * torch.clamp(rn - k[10], min=0.0) / rn.clamp(min=1e-30)
-    # bonds: perimeter + tension, F_i = (a_{i+1} + L_i) u_{i+1} - (a_i + L_i) u_i
-    xp = torch.roll(xx, 1, dims=1)
-    yp = torch.roll(yy, 1, dims=1)
+    # bonds: perimeter + tension, F_i = (a_{i+1} + L_i) u_{i+1} - (a_i + L_i) u_i, with
+    # bond i from particle i - 1 to i
     bx = xx - xp
     by = yy - yp
     length = torch.sqrt(bx * bx + by * by)
     ux = bx / length
     uy = by / length
-    a = k[0] * (length * k[1] - 1.0)
-    uxn = torch.roll(ux, -1, dims=1)
-    uyn = torch.roll(uy, -1, dims=1)
-    cn = torch.roll(a, -1, dims=1) + lam
-    cs = a + lam
+    bxn = xn - xx
+    byn = yn - yy
+    length_n = torch.sqrt(bxn * bxn + byn * byn)
+    uxn = bxn / length_n
+    uyn = byn / length_n
+    cn = k[0] * (length_n * k[1] - 1.0) + lam
+    cs = k[0] * (length * k[1] - 1.0) + lam
     # area: F = -(eps_A/A0)(A/A0 - 1) grad A
-    xn = torch.roll(xx, -1, dims=1)
-    yn = torch.roll(yy, -1, dims=1)
     area = 0.5 * (xx * yn - xn * yy).sum(1, keepdim=True)
     ga = (-0.5 * k[2]) * (area * k[3] - 1.0)
     fx_all = fpx + cn * uxn - cs * ux + ga * (yn - yp) + wf * xx
     fy_all = fpy + cn * uyn - cs * uy + ga * (xp - xn) + wf * yy
-    return torch.stack([fx_all, fy_all], dim=-1)
+    return xx, yy, fx_all, fy_all
+
+
+def step_force(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
+               lam_rows: torch.Tensor, k: tuple) -> torch.Tensor:
+    """Total force ``(R, n, 2)`` of MODEL.md on positions ``x`` (:func:`step_force_planes`
+    stacked)."""
+    _, _, fx, fy = step_force_planes(x, sp, lam_rows, k)
+    return torch.stack([fx, fy], dim=-1)

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import torch
 
-from .forces import Coefficients, PairData, step_force, total_force
+from .forces import Coefficients, PairData, step_force_planes, total_force
 
 
 def euler_maruyama(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
@@ -60,9 +60,10 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
     ``d2`` is the largest squared displacement of ``x_new`` from ``reference`` (0-d), for
     the rebuild check, computed here so that it costs no extra pass and no sync.
     """
-    force = step_force(x, pairs, lam_rows, k)
-    polar = torch.stack([torch.cos(theta), torch.sin(theta)], dim=-1) * v0[:, None]
-    x_new = x + k[13] * (polar[:, None, :] + k[14] * force)
+    xx, yy, fx, fy = step_force_planes(x, pairs, lam_rows, k)
+    nx = xx + k[13] * ((torch.cos(theta) * v0)[:, None] + k[14] * fx)
+    ny = yy + k[13] * ((torch.sin(theta) * v0)[:, None] + k[14] * fy)
+    x_new = torch.stack([nx, ny], dim=-1)
     theta_new = theta + noise * xi
     d = x_new - reference
     d2 = (d * d).sum(-1).max()
