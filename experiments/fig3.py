@@ -34,10 +34,11 @@ OBSERVABLES = ("gamma", "c_in", "c_out")
 STEADY_DRIFT = 0.02
 
 
-def steady_points(runs: Path, t_min: float | None, t_max: float | None = None
-                  ) -> list[dict]:
+def steady_points(runs: Path, t_min: float | None, t_max: float | None = None,
+                  series: dict | None = None) -> list[dict]:
     """One row per (job, replica): Pe, Lambda, init, seed and the steady-state observables
-    over ``t_min <= t <= t_max`` (defaults: the second half of the run up to its end)."""
+    over ``t_min <= t <= t_max`` (defaults: the second half of the run up to its end).
+    ``series``, if given, receives ``(t, gamma)`` per ``(Pe, Lambda, init, seed)``."""
     rows = []
     for job in find_jobs(runs):
         cfg = job.config
@@ -62,6 +63,8 @@ def steady_points(runs: Path, t_min: float | None, t_max: float | None = None
             g = traj.observables["gamma"]["value"][keep]
             g = g if g.ndim == 1 else g[:, b]
             row["gamma_drift"] = drift(g, t, t0)
+            if series is not None:
+                series[(row["Pe"], row["Lambda"], row["init"], row["seed"])] = (t, g)
             rows.append(row)
     return rows
 
@@ -129,15 +132,16 @@ def main() -> None:
     a = ap.parse_args()
     if a.t_min is not None and a.t_max is not None and a.t_min >= a.t_max:
         ap.error(f"--t-min {a.t_min:g} must be below --t-max {a.t_max:g}")
-    rows = choose(aggregate(steady_points(a.runs, a.t_min, a.t_max)), a.seg_pe_max)
+    series: dict = {}
+    rows = choose(aggregate(steady_points(a.runs, a.t_min, a.t_max, series)), a.seg_pe_max)
     if not rows:
         raise SystemExit(f"no jobs under {a.runs}")
     a.out.mkdir(parents=True, exist_ok=True)
     pes = sorted({r["Pe"] for r in rows})
     lams = sorted({r["Lambda"] for r in rows})
-    fig = Figure(figsize=(13, 9))
+    fig = Figure(figsize=(13, 13))
     FigureCanvasAgg(fig)
-    ax = fig.subplots(2, 2)
+    ax = fig.subplots(3, 2)
     for pe in pes:
         sel = [r for r in rows if r["Pe"] == pe]
         line = ax[0, 0].errorbar([r["Lambda"] for r in sel], [r["gamma"] for r in sel],
@@ -180,6 +184,21 @@ def main() -> None:
                       label=f"$c_{{out}}$, $\\Lambda$ = {lam:g}")
     ax[1, 1].set_xlabel("Pe")
     ax[1, 1].legend(frameon=False, fontsize=8)
+    # gamma(t) of both starts at the two highest Pe: the mixed start comes from above, the
+    # segregated from below; where they meet, the point is steady
+    show = [v for v in (1.5, 3.0, 10.0) if v in lams] or lams[-3:]
+    colours = dict(zip(show, ("C0", "C1", "C2"), strict=False))
+    for col, pe in enumerate(pes[-2:]):
+        axt = ax[2, col]
+        for (spe, lam, init, seed), (t, g) in sorted(series.items()):
+            if spe != pe or lam not in colours:
+                continue
+            axt.plot(t, g, color=colours[lam], lw=0.8, ls="-" if init == "mixed" else "--",
+                     label=f"$\\Lambda$ = {lam:g}, {init}, seed {seed}")
+        axt.set_xlabel(r"$t / \tau_R$")
+        axt.set_ylabel(r"$\gamma$")
+        axt.set_title(f"Pe = {pe:g}: both starts", fontsize=9)
+        axt.legend(frameon=False, fontsize=6)
     fig.tight_layout()
     fig.savefig(a.out / "fig3.png", dpi=100)
     with open(a.out / "fig3.csv", "w", newline="") as fh:
