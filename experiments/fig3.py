@@ -55,13 +55,13 @@ def steady_points(runs: Path, t_min: float | None, t_max: float | None = None,
         for b, lam in enumerate(lams):
             row = {"Pe": float(cfg["Pe"]), "Lambda": float(lam), "init": cfg["init"],
                    "seed": int(cfg.get("seed", 0)) + b, "t_final": float(t[-1])}
+            values = {}
             for name in OBSERVABLES:
                 v = traj.observables[name]["value"][keep]
-                v = v if v.ndim == 1 else v[:, b]
+                values[name] = v = v if v.ndim == 1 else v[:, b]
                 s = steady_state_mean(v, t, t_min=t0)
                 row[name], row[f"{name}_err"] = s.mean, s.stderr
-            g = traj.observables["gamma"]["value"][keep]
-            g = g if g.ndim == 1 else g[:, b]
+            g = values["gamma"]
             row["gamma_drift"] = drift(g, t, t0)
             if series is not None:
                 series[(row["Pe"], row["Lambda"], row["init"], row["seed"])] = (t, g)

@@ -558,19 +558,17 @@ def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.T
     within ``l_Lambda``.
     """
     eps_c, eps_adh, inv_s, s2, la2, lL2 = k[4], k[5], k[6], k[7], k[8], k[9]
-    idx = pk & INDEX_MASK
-    code = pk >> INDEX_BITS
+    idx, other, type1 = unpack_slots(pk)
     gx = _take(xs, idx) - px  # x_k - x_i
     gy = _take(ys, idx) - py
     r2 = gx * gx + gy * gy
-    other = code > 0
     w = torch.where(r2 <= s2, eps_c, (other & (r2 <= la2)).to(xs.dtype) * eps_adh)
     coef = w * (torch.rsqrt(r2.clamp(min=1e-30)) - inv_s)
     fx = (coef * gx).sum(0)
     fy = (coef * gy).sum(0)
     cont = (other & (r2 <= lL2)).to(xs.dtype)
     n_all = cont.sum(0)
-    n1 = torch.where(code == CODE_TYPE1, cont, 0.0).sum(0)
+    n1 = torch.where(type1, cont, 0.0).sum(0)
     return fx, fy, n1, n_all
 
 
