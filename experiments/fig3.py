@@ -9,8 +9,10 @@ seeds (``seed=...`` jobs) are averaged. Where both starts were run at one (Pe, L
 the other start is drawn too (open markers, ``gamma_other_start`` in the CSV): a mixed
 start approaches the steady state from above, a segregated one from below. Each point
 also gets ``gamma_drift``, the change of gamma between the two halves of its averaging
-window; the script lists the points that still move. Writes
-``experiments/fig3/fig3.png`` and ``fig3.csv``.
+window; the script lists the points that still move. Where several Lambda values ran
+from the same start (``+experiment=fig3_common_start``), their differences are also
+compared start by start (``fig3_paired.csv``). Writes ``experiments/fig3/fig3.png``,
+``fig3.csv`` and ``fig3_paired.csv``.
 """
 
 from __future__ import annotations
@@ -48,13 +50,15 @@ def steady_points(runs: Path, t_min: float | None, t_max: float | None = None,
             print(f"skipping {job.path}: no trajectory yet")
             continue
         lams = cfg.get("replica_Lambda") or [cfg["Lambda"]] * int(cfg["replicas"])
+        seeds = [int(cfg.get("seed", 0)) + s
+                 for s in cfg.get("replica_seed") or range(len(lams))]
         t = traj.observables["gamma"]["time"]
         keep = t <= t_max if t_max is not None else np.ones(t.shape, dtype=bool)
         t = t[keep]
         t0 = t_min if t_min is not None else 0.5 * t[-1]
         for b, lam in enumerate(lams):
             row = {"Pe": float(cfg["Pe"]), "Lambda": float(lam), "init": cfg["init"],
-                   "seed": int(cfg.get("seed", 0)) + b, "t_final": float(t[-1])}
+                   "seed": int(seeds[b]), "t_final": float(t[-1])}
             values = {}
             for name in OBSERVABLES:
                 v = traj.observables[name]["value"][keep]
@@ -100,6 +104,35 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return out
 
 
+def paired_steps(rows: list[dict]) -> list[dict]:
+    """gamma's steps in Lambda compared on common starts (``replica_seed``): for each
+    (Pe, start) and each pair of neighbouring Lambda values run from the same seed, the
+    drop ``gamma(Lambda_lo) - gamma(Lambda_hi)`` (positive: decreasing in Lambda),
+    averaged over the seeds that have both, with the larger of their spread (n >= 2) and
+    the blocking errors combined. The spread of the random starts, which dominates where
+    the state is slow, cancels from these differences. Takes :func:`steady_points`' rows;
+    pairs come only from seeds run at two or more Lambda values."""
+    by_start: dict[tuple, dict[float, dict]] = {}
+    for r in rows:
+        by_start.setdefault((r["Pe"], r["init"], r["seed"]), {})[r["Lambda"]] = r
+    steps: dict[tuple, list[tuple[float, float]]] = {}
+    for (pe, init, _), runs in by_start.items():
+        lams = sorted(runs)
+        for lo, hi in zip(lams, lams[1:], strict=False):
+            steps.setdefault((pe, init, lo, hi), []).append(
+                (runs[lo]["gamma"] - runs[hi]["gamma"],
+                 float(np.hypot(runs[lo]["gamma_err"], runs[hi]["gamma_err"]))))
+    out = []
+    for (pe, init, lo, hi), de in sorted(steps.items()):
+        d, e = np.array(de).T
+        n = len(d)
+        spread = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+        out.append({"Pe": pe, "init": init, "Lambda_lo": lo, "Lambda_hi": hi,
+                    "n_starts": n, "drop": float(d.mean()),
+                    "drop_err": max(spread, float(np.sqrt((e * e).sum()) / n))})
+    return out
+
+
 def choose(rows: list[dict], seg_pe_max: float) -> list[dict]:
     """The paper's choice of start, segregated for Pe <= seg_pe_max and Lambda > 1, one
     row per (Pe, Lambda) from :func:`aggregate`'s rows (the other start if the chosen one
@@ -133,7 +166,9 @@ def main() -> None:
     if a.t_min is not None and a.t_max is not None and a.t_min >= a.t_max:
         ap.error(f"--t-min {a.t_min:g} must be below --t-max {a.t_max:g}")
     series: dict = {}
-    rows = choose(aggregate(steady_points(a.runs, a.t_min, a.t_max, series)), a.seg_pe_max)
+    points = steady_points(a.runs, a.t_min, a.t_max, series)
+    rows = choose(aggregate(points), a.seg_pe_max)
+    paired = paired_steps(points)
     if not rows:
         raise SystemExit(f"no jobs under {a.runs}")
     a.out.mkdir(parents=True, exist_ok=True)
@@ -205,6 +240,11 @@ def main() -> None:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+    if paired:
+        with open(a.out / "fig3_paired.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(paired[0]))
+            w.writeheader()
+            w.writerows(paired)
     for pe in pes:
         g = [r["gamma"] for r in rows if r["Pe"] == pe]
         mono = all(np.diff(g) <= 0)
@@ -219,6 +259,11 @@ def main() -> None:
         if alt:
             print("         other start: " + ", ".join(f"Lambda {lam:g}: {g:.3f}"
                                                        for lam, g in alt))
+        pairs = [p for p in paired if p["Pe"] == pe]
+        if pairs:
+            print("         on common starts, drop of gamma: " + ", ".join(
+                f"Lambda {p['Lambda_lo']:g}->{p['Lambda_hi']:g} {p['drop']:+.3f}"
+                f"+-{p['drop_err']:.3f} ({p['n_starts']})" for p in pairs))
 
 
 if __name__ == "__main__":

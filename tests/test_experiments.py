@@ -18,6 +18,7 @@ EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml
 TINY = ["N=12", "t_max=0.04", "log_every=0.01", "frame_every=0.02", "snapshot_every=0.04",
         "checkpoint_every=0.02", "progress_every=1000"]
 ANALYSIS = {"fig2": "fig2.py", "fig3": "fig3.py", "fig3_segregated": "fig3.py",
+            "fig3_common_start": "fig3.py",
             "fig4": "fig4.py", "fig4_ratio": "fig4.py"}
 
 
@@ -116,6 +117,31 @@ def test_fig3_averages_seeds_and_keeps_the_other_start() -> None:
     assert got[(0.1, 2.0)]["gamma_other_start"] == pytest.approx(0.7)
     assert got[(0.1, 0.5)]["init"] == "mixed"
     assert np.isnan(got[(0.1, 0.5)]["gamma_other_start"])
+
+
+def test_fig3_paired_steps_compare_lambda_values_on_common_starts() -> None:
+    """Neighbouring Lambda values run from the same seed are differenced start by start:
+    an offset shared by one start's runs cancels, so the drop is resolved even though the
+    starts' own values differ by more than it; runs of one Lambda per seed give no pair."""
+    fig3 = _load_script("fig3")
+
+    def row(lam, seed, g, err=0.002, pe=0.1, init="mixed"):
+        return {"Pe": pe, "Lambda": lam, "init": init, "seed": seed, "gamma": g,
+                "gamma_err": err}
+
+    offset = {1000: 0.0, 1001: -0.05}  # the starts differ by 0.05
+    drop = {0.1: 0.0, 0.5: -0.02, 1.0: -0.03}  # gamma falls by 0.02, then 0.01
+    rows = [row(lam, s, 0.75 + offset[s] + drop[lam] + 0.001 * (s - 1000))
+            for s in offset for lam in drop]
+    rows += [row(0.1, 3, 0.9), row(0.5, 4, 0.6)]  # unpaired: one Lambda per seed
+    rows += [row(0.1, 1000, 0.1, init="segregated"), row(0.5, 1000, 0.2, pe=0.4)]
+    got = fig3.paired_steps(rows)
+    assert [(p["Lambda_lo"], p["Lambda_hi"], p["n_starts"]) for p in got] == [
+        (0.1, 0.5, 2), (0.5, 1.0, 2)]
+    assert got[0]["drop"] == pytest.approx(0.02)
+    assert got[1]["drop"] == pytest.approx(0.01)
+    # no spread between the two starts' drops: the blocking errors set the error bar
+    assert got[0]["drop_err"] == pytest.approx(np.sqrt(4 * 0.002**2) / 2)
 
 
 def test_fig3_drift_is_zero_when_flat_and_measures_a_trend() -> None:

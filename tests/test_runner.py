@@ -122,6 +122,7 @@ def test_kill9_then_resume_is_bitwise_equal(tmp_path: Path) -> None:
     ("N=1", "N"),
     ("f=1.5", "f"),
     ("resume=sometimes", "resume"),
+    ("replica_seed=[1,2]", "replica_seed"),  # replicas = 1
 ])
 def test_bad_input_exits_nonzero_naming_the_key(tmp_path: Path, override: str,
                                                 key: str) -> None:
@@ -130,6 +131,43 @@ def test_bad_input_exits_nonzero_naming_the_key(tmp_path: Path, override: str,
     lines = [ln for ln in proc.stderr.splitlines() if key in ln]
     assert lines, proc.stderr
     assert not any(tmp_path.rglob("*.pt"))
+
+
+def test_identity_of_jobs_without_replica_seed_is_unchanged() -> None:
+    """``replica_seed`` came after jobs had been run: left unset it is not part of the
+    identity, so those jobs keep their hashes and resume (hashes from before the key)."""
+    from hydra import compose, initialize_config_module
+
+    import torchrings.run  # noqa: F401  (registers the schema)
+    from torchrings import config as C
+
+    def ident(overrides: list[str]) -> dict:
+        with initialize_config_module(config_module="torchrings.conf", version_base="1.3"):
+            return C.identity(C.to_dict(compose(config_name="config", overrides=overrides)))
+
+    assert C.identity_hash(ident([])) == "bc4d100316597de2"
+    assert C.identity_hash(ident(["+experiment=fig3", "Pe=0.2"])) == "c01c5a7fcc6b892a"
+    seeded = ident(["replicas=2", "replica_seed=[3,3]"])
+    assert seeded["replica_seed"] == [3, 3]
+    assert C.identity_hash(seeded) != C.identity_hash(ident(["replicas=2"]))
+
+
+def test_replica_seed_gives_common_starts(tmp_path: Path) -> None:
+    """Replicas with the same ``replica_seed`` offset start from the same configuration
+    and get the same noise: at equal parameters they stay equal, and equal to the seed
+    ``seed + offset`` run alone; a different offset gives a different start."""
+    common = ["seed=3", "replicas=3", "replica_seed=[2,2,3]", "replica_Lambda=[1.5,1.5,1.5]"]
+    run([*SMALL, *common, "t_max=1", f"out={tmp_path / 'a'}"], cwd=tmp_path)
+    run([*SMALL, "seed=5", "Lambda=1.5", "t_max=1", f"out={tmp_path / 'b'}"], cwd=tmp_path)
+    (job_a,) = (tmp_path / "a").iterdir()
+    (job_b,) = (tmp_path / "b").iterdir()
+    a0 = torch.as_tensor(read_trajectory(job_a).positions[0])
+    a, b = final_positions(job_a), final_positions(job_b)
+    n = a.shape[0] // 3
+    assert torch.equal(a[:n], a[n:2 * n])
+    assert torch.equal(a[:n], b)
+    assert not torch.allclose(a0[:n], a0[2 * n:], atol=1.0)
+    assert not torch.allclose(a[:n], a[2 * n:], atol=1.0)
 
 
 def test_mismatched_checkpoint_is_refused_and_nothing_lost(tmp_path: Path) -> None:

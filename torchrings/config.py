@@ -41,6 +41,7 @@ class JobConfig:
     replicas: int = 1
     replica_Pe: list[float] | None = None
     replica_Lambda: list[float] | None = None
+    replica_seed: list[int] | None = None
     dtype: str = "float32"
     device: str = "cpu"
     t_max: float = 50.0
@@ -59,6 +60,10 @@ class JobConfig:
     check_every: int = 1
     out: str = "outputs"
 
+
+#: Identity keys added after jobs had been run: left out of a job's identity while unset,
+#: so that the identities (and resumability) of those earlier jobs are unchanged.
+LATER_IDENTITY_KEYS = ("replica_seed",)
 
 #: The runner's defaults where they differ from ModelParams': a small, fast default job.
 RUN_DEFAULTS = {"N": 300, "Lambda": 10.0}
@@ -109,13 +114,27 @@ def validate(cfg: dict[str, Any]) -> None:
     need("threads", cfg["threads"] >= 0, "threads >= 0 (0 = automatic)")
     need("skin", cfg["skin"] > 0, "skin > 0")
     need("check_every", cfg["check_every"] >= 1, "check_every >= 1")
-    for key in ("replica_Pe", "replica_Lambda"):
+    for key in ("replica_Pe", "replica_Lambda", "replica_seed"):
         if cfg.get(key) is not None:
             need(key, len(cfg[key]) == cfg["replicas"], f"a list of length replicas = "
                  f"{cfg['replicas']}")
+    if cfg.get("replica_seed") is not None:
+        need("replica_seed", cfg["seed"] + min(cfg["replica_seed"]) >= 0,
+             "offsets with seed + offset >= 0")
     dev = str(cfg["device"])
     need("device", dev == "cpu" or dev.startswith("cuda") or dev == "mps",
          "cpu, cuda, cuda:K, mps")
+
+
+def replica_seeds(cfg: dict[str, Any]) -> list[int]:
+    """The seed of each replica's initial state and noise: ``seed + replica_seed[b]``
+    (``replica_seed`` defaults to ``0, 1, ..., B-1``). An offset repeated starts those
+    replicas from the same configuration with the same noise (a Lambda sweep on common
+    starts); a sweep over ``seed`` still moves every replica."""
+    offsets = cfg.get("replica_seed")
+    if offsets is None:
+        offsets = range(int(cfg["replicas"]))
+    return [int(cfg["seed"]) + int(s) for s in offsets]
 
 
 def model_params(cfg: dict[str, Any]) -> list[ModelParams]:
@@ -135,8 +154,10 @@ def model_params(cfg: dict[str, Any]) -> list[ModelParams]:
 
 
 def identity(cfg: dict[str, Any]) -> dict[str, Any]:
-    """The keys that define a job (everything but ``NON_IDENTITY_KEYS``)."""
-    return {k: v for k, v in sorted(cfg.items()) if k not in NON_IDENTITY_KEYS}
+    """The keys that define a job (everything but ``NON_IDENTITY_KEYS``, and the
+    ``LATER_IDENTITY_KEYS`` left unset)."""
+    return {k: v for k, v in sorted(cfg.items()) if k not in NON_IDENTITY_KEYS
+            and not (k in LATER_IDENTITY_KEYS and v is None)}
 
 
 def identity_hash(ident: dict[str, Any]) -> str:

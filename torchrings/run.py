@@ -126,10 +126,11 @@ class Job:
     def _simulation(self, ckpt: dict[str, Any] | None) -> Simulation:
         cfg = self.cfg
         device, dtype = self._device(), getattr(torch, cfg["dtype"])
-        kwargs = dict(seed=cfg["seed"], skin=cfg["skin"], check_every=cfg["check_every"],
+        seeds = C.replica_seeds(cfg)
+        kwargs = dict(seed=seeds, skin=cfg["skin"], check_every=cfg["check_every"],
                       compile=cfg["compile"])
         if ckpt is None:
-            state = init_state(self.params[0], mode=cfg["init"], seed=cfg["seed"],
+            state = init_state(self.params[0], mode=cfg["init"], seed=seeds,
                                device=device, dtype=dtype, replicas=cfg["replicas"])
             return Simulation(self.params, state, **kwargs)
         state = RingState.from_state_dict(ckpt["sim"]["state"]).to(device, dtype)
