@@ -45,6 +45,23 @@ def final_positions(job: Path) -> torch.Tensor:
     return load_checkpoint(path)["sim"]["state"]["positions"]
 
 
+def test_progress_rate_excludes_the_first_step_and_resume_shows_last_values(
+        monkeypatch) -> None:
+    """The rate counts from the first completed step (a compile inside it does not
+    count), so the ETA is right from the first line; a resumed run shows the gamma and M
+    of its checkpoint until its next record."""
+    from torchrings import progress as P
+
+    clock = iter([0.0, 100.0, 101.0, 101.0])  # init; step 501 done after a 100 s compile
+    monkeypatch.setattr(P.time, "perf_counter", lambda: next(clock))
+    prog = P.Progress(1000, dt=0.01, every=1e9, live=False, last={"gamma": 0.7, "M": 3.0})
+    prog.update(501)
+    assert np.isnan(prog.rate(501))
+    prog.update(601)  # 100 steps in 1 s
+    line = prog.line(601)
+    assert "gamma=0.7000 M=3.000 100 steps/s ETA 0:00:04" in line
+
+
 def test_multirun_two_jobs_write_tensorboard_and_h5md(tmp_path: Path) -> None:
     run(["-m", "Pe=0.2,0.4", *SMALL, "t_max=1", f"out={tmp_path / 'out'}"], cwd=tmp_path)
     jobs = sorted(p.name for p in (tmp_path / "out").iterdir() if p.is_dir())

@@ -22,36 +22,44 @@ class Progress:
 
     A log line (for Hydra's job log and SLURM output) every ``every`` wall seconds;
     when stderr is a terminal, also a live one-line bar redrawn at most 4 times a second.
+    The rate (and the ETA) count from the first step that completed, so that the
+    compilation and the first neighbour build inside it do not distort them; ``last``
+    (the observables of the last record, kept in a checkpoint) fills gamma and M of a
+    resumed run until its next record.
     """
 
-    def __init__(self, start_step: int, total_steps: int, dt: float, every: float,
-                 live: bool | None = None) -> None:
-        self.start_step = start_step
+    def __init__(self, total_steps: int, dt: float, every: float,
+                 live: bool | None = None, last: dict[str, float] | None = None) -> None:
         self.total = total_steps
         self.dt = dt
         self.every = every
         self.live = sys.stderr.isatty() if live is None else live
-        self.t0 = time.perf_counter()
-        self.last_log = self.t0
+        self.first: tuple[int, float] | None = None  # (step, wall time) of the first update
+        self.last_log = time.perf_counter()
         self.last_bar = 0.0
-        self.gamma = float("nan")
-        self.M = float("nan")
+        self.gamma = float((last or {}).get("gamma", math.nan))
+        self.M = float((last or {}).get("M", math.nan))
 
     def rate(self, step: int) -> float:
-        el = time.perf_counter() - self.t0
-        return (step - self.start_step) / el if el > 0 else float("nan")
+        """Steps per wall second since the first completed step (nan before two)."""
+        if self.first is None or step <= self.first[0]:
+            return float("nan")
+        return (step - self.first[0]) / (time.perf_counter() - self.first[1])
 
     def line(self, step: int) -> str:
         rate = self.rate(step)
         eta = (self.total - step) / rate if rate > 0 else float("inf")
+        shown = f"{rate:.0f}" if math.isfinite(rate) else "?"
         return (f"step {step}/{self.total} t={step * self.dt:.2f} gamma={self.gamma:.4f} "
-                f"M={self.M:.3f} {rate:.0f} steps/s ETA {_hms(eta)}")
+                f"M={self.M:.3f} {shown} steps/s ETA {_hms(eta)}")
 
     def update(self, step: int, observables: dict[str, float] | None = None) -> None:
         if observables:
             self.gamma = observables.get("gamma", self.gamma)
             self.M = observables.get("M", self.M)
         now = time.perf_counter()
+        if self.first is None:
+            self.first = (step, now)
         if now - self.last_log >= self.every:
             self.last_log = now
             self._clear()

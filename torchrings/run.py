@@ -239,7 +239,8 @@ class Job:
             self.tb.hparams({k: v for k, v in self.identity.items()
                              if v is not None and not isinstance(v, list)}, list(METRICS))
             self._record(sim, 0, None)
-        progress = Progress(start, self.total_steps, self.dt, cfg["progress_every"])
+        progress = Progress(self.total_steps, self.dt, cfg["progress_every"],
+                            last=self.last)
         while sim.state.step < self.total_steps:
             if self.stop_signal is not None:
                 self._on_signal(sim, old)
