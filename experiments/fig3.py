@@ -133,6 +133,31 @@ def paired_steps(rows: list[dict]) -> list[dict]:
     return out
 
 
+def reversals(rows: list[dict]) -> list[tuple[float, float, float, float]]:
+    """Where gamma rises from one Lambda to the next in ``rows`` (one Pe, sorted by
+    Lambda): ``(Lambda_lo, Lambda_hi, rise, error of the rise)``."""
+    out = []
+    for lo, hi in zip(rows, rows[1:], strict=False):
+        rise = hi["gamma"] - lo["gamma"]
+        if rise > 0:
+            out.append((lo["Lambda"], hi["Lambda"], rise,
+                         float(np.hypot(lo["gamma_err"], hi["gamma_err"]))))
+    return out
+
+
+def monotonicity(rows: list[dict], n_sigma: float = 2.0) -> str:
+    """'monotonically decreasing' if gamma never rises with Lambda; 'decreasing within
+    errors' if every rise is below ``n_sigma`` times its error bar; else 'NOT monotonic'.
+    The rises are listed."""
+    rises = reversals(rows)
+    if not rises:
+        return "monotonically decreasing"
+    listed = ", ".join(f"Lambda {lo:g}->{hi:g} {r:+.4f}+-{e:.4f}" for lo, hi, r, e in rises)
+    if all(r <= n_sigma * e for _, _, r, e in rises):
+        return f"decreasing within errors (rises below {n_sigma:g} sigma: {listed})"
+    return f"NOT monotonic (rises: {listed})"
+
+
 def choose(rows: list[dict], seg_pe_max: float) -> list[dict]:
     """The paper's choice of start, segregated for Pe <= seg_pe_max and Lambda > 1, one
     row per (Pe, Lambda) from :func:`aggregate`'s rows (the other start if the chosen one
@@ -174,9 +199,18 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     pes = sorted({r["Pe"] for r in rows})
     lams = sorted({r["Lambda"] for r in rows})
-    fig = Figure(figsize=(13, 13))
+    # seeds run at several Lambda values (common starts), per Pe: the fourth row
+    common: dict[float, dict[int, int]] = {}
+    for pe, _, init, seed in series:
+        if init == "mixed":
+            common.setdefault(pe, {}).setdefault(seed, 0)
+            common[pe][seed] += 1
+    common = {pe: {s for s, n in c.items() if n > 1} for pe, c in common.items()}
+    common = {pe: c for pe, c in common.items() if c}
+    rows_fig = 4 if common else 3
+    fig = Figure(figsize=(13, 4.3 * rows_fig))
     FigureCanvasAgg(fig)
-    ax = fig.subplots(3, 2)
+    ax = fig.subplots(rows_fig, 2)
     for pe in pes:
         sel = [r for r in rows if r["Pe"] == pe]
         line = ax[0, 0].errorbar([r["Lambda"] for r in sel], [r["gamma"] for r in sel],
@@ -234,6 +268,23 @@ def main() -> None:
         axt.set_ylabel(r"$\gamma$")
         axt.set_title(f"Pe = {pe:g}: both starts", fontsize=9)
         axt.legend(frameon=False, fontsize=6)
+    # gamma(t) of the Lambda values run from one start: the ordering in Lambda without
+    # the spread of the random starts
+    for col, pe in enumerate(sorted(common)[:2]):
+        axc = ax[3, col]
+        seeds = sorted(common[pe])
+        for (spe, lam, init, seed), (t, g) in sorted(series.items()):
+            if spe != pe or init != "mixed" or seed not in seeds:
+                continue
+            k = sorted({key[1] for key in series if key[0] == pe and key[3] == seed})
+            axc.plot(t, g, lw=0.8, color=f"C{k.index(lam)}",
+                     ls=("-", "--", ":", "-.")[seeds.index(seed) % 4],
+                     label=f"$\\Lambda$ = {lam:g}, seed {seed}")
+        axc.set_xlabel(r"$t / \tau_R$")
+        axc.set_ylabel(r"$\gamma$")
+        axc.set_title(f"Pe = {pe:g}: Lambda values on common starts (one line style "
+                      "per start)", fontsize=9)
+        axc.legend(frameon=False, fontsize=6, ncol=2)
     fig.tight_layout()
     fig.savefig(a.out / "fig3.png", dpi=100)
     with open(a.out / "fig3.csv", "w", newline="") as fh:
@@ -246,10 +297,10 @@ def main() -> None:
             w.writeheader()
             w.writerows(paired)
     for pe in pes:
-        g = [r["gamma"] for r in rows if r["Pe"] == pe]
-        mono = all(np.diff(g) <= 0)
+        sel = [r for r in rows if r["Pe"] == pe]
+        g = [r["gamma"] for r in sel]
         print(f"Pe = {pe:g}: gamma(Lambda) = {np.round(g, 3).tolist()} "
-              f"{'monotonically decreasing' if mono else 'NOT monotonic'}")
+              f"{monotonicity(sel)}")
         alt = [(r["Lambda"], r["gamma_other_start"]) for r in rows
                if r["Pe"] == pe and np.isfinite(r["gamma_other_start"])]
         moving = [f"Lambda {r['Lambda']:g} ({r['gamma_drift']:+.3f})" for r in rows

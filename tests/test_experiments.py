@@ -144,6 +144,21 @@ def test_fig3_paired_steps_compare_lambda_values_on_common_starts() -> None:
     assert got[0]["drop_err"] == pytest.approx(np.sqrt(4 * 0.002**2) / 2)
 
 
+def test_fig3_monotonicity_tells_resolved_rises_from_noise() -> None:
+    fig3 = _load_script("fig3")
+
+    def pts(g, err):
+        return [{"Lambda": lam, "gamma": v, "gamma_err": err}
+                for lam, v in zip((0.1, 1.0, 3.0, 10.0), g, strict=True)]
+
+    assert fig3.monotonicity(pts([0.8, 0.7, 0.2, 0.1], 0.01)) == "monotonically decreasing"
+    noisy = fig3.monotonicity(pts([0.8, 0.7, 0.0990, 0.0997], 0.0005))  # +0.0007 < 2 sigma
+    assert noisy.startswith("decreasing within errors") and "3->10 +0.0007" in noisy
+    assert fig3.monotonicity(pts([0.7, 0.75, 0.2, 0.1], 0.005)).startswith("NOT monotonic")
+    assert fig3.reversals(pts([0.7, 0.75, 0.2, 0.1], 0.005)) == [
+        (0.1, 1.0, pytest.approx(0.05), pytest.approx(0.005 * np.sqrt(2)))]
+
+
 def test_fig3_drift_is_zero_when_flat_and_measures_a_trend() -> None:
     fig3 = _load_script("fig3")
     t = np.linspace(0.0, 1000.0, 1001)
