@@ -273,11 +273,11 @@ def main() -> None:
     for col, pe in enumerate(sorted(common)[:2]):
         axc = ax[3, col]
         seeds = sorted(common[pe])
-        for (spe, lam, init, seed), (t, g) in sorted(series.items()):
-            if spe != pe or init != "mixed" or seed not in seeds:
-                continue
-            k = sorted({key[1] for key in series if key[0] == pe and key[3] == seed})
-            axc.plot(t, g, lw=0.8, color=f"C{k.index(lam)}",
+        mine = {k: v for k, v in series.items()
+                if k[0] == pe and k[2] == "mixed" and k[3] in seeds}
+        lams_c = sorted({k[1] for k in mine})
+        for (_, lam, _, seed), (t, g) in sorted(mine.items()):
+            axc.plot(t, g, lw=0.8, color=f"C{lams_c.index(lam)}",
                      ls=("-", "--", ":", "-.")[seeds.index(seed) % 4],
                      label=f"$\\Lambda$ = {lam:g}, seed {seed}")
         axc.set_xlabel(r"$t / \tau_R$")
