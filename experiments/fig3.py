@@ -145,16 +145,24 @@ def reversals(rows: list[dict]) -> list[tuple[float, float, float, float]]:
     return out
 
 
-def monotonicity(rows: list[dict], n_sigma: float = 2.0) -> str:
+#: Rises of gamma smaller than this are ties: about one contact changing type among the
+#: ~150 type-1 rings of N = 500 (gamma averages n_2/(n_1 + n_2) over them, ~6 contacts
+#: each). The frozen single clusters of the segregated start at Pe <= 0.2 differ by less.
+GAMMA_RESOLUTION = 1e-3
+
+
+def monotonicity(rows: list[dict], n_sigma: float = 2.0,
+                 atol: float = GAMMA_RESOLUTION) -> str:
     """'monotonically decreasing' if gamma never rises with Lambda; 'decreasing within
-    errors' if every rise is below ``n_sigma`` times its error bar; else 'NOT monotonic'.
-    The rises are listed."""
+    errors' if every rise is below ``n_sigma`` times its error bar or below ``atol``;
+    else 'NOT monotonic'. The rises are listed."""
     rises = reversals(rows)
     if not rises:
         return "monotonically decreasing"
-    listed = ", ".join(f"Lambda {lo:g}->{hi:g} {r:+.4f}+-{e:.4f}" for lo, hi, r, e in rises)
-    if all(r <= n_sigma * e for _, _, r, e in rises):
-        return f"decreasing within errors (rises below {n_sigma:g} sigma: {listed})"
+    listed = ", ".join(f"Lambda {lo:g}->{hi:g} {r:+.2g}+-{e:.2g}" for lo, hi, r, e in rises)
+    if all(r <= max(n_sigma * e, atol) for _, _, r, e in rises):
+        return (f"decreasing within errors (rises below {n_sigma:g} sigma or "
+                f"{atol:g}: {listed})")
     return f"NOT monotonic (rises: {listed})"
 
 

@@ -155,6 +155,10 @@ def test_fig3_monotonicity_tells_resolved_rises_from_noise() -> None:
     noisy = fig3.monotonicity(pts([0.8, 0.7, 0.0990, 0.0997], 0.0005))  # +0.0007 < 2 sigma
     assert noisy.startswith("decreasing within errors") and "3->10 +0.0007" in noisy
     assert fig3.monotonicity(pts([0.7, 0.75, 0.2, 0.1], 0.005)).startswith("NOT monotonic")
+    # frozen clusters: a rise of 4e-5 with a tiny error bar is a tie (below GAMMA_RESOLUTION)
+    frozen = pts([0.8, 0.7, 0.09996, 0.1], 1e-5)
+    assert fig3.monotonicity(frozen).startswith("decreasing within errors")
+    assert fig3.monotonicity(frozen, atol=0.0).startswith("NOT monotonic")
     assert fig3.reversals(pts([0.7, 0.75, 0.2, 0.1], 0.005)) == [
         (0.1, 1.0, pytest.approx(0.05), pytest.approx(0.005 * np.sqrt(2)))]
 
