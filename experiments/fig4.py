@@ -90,7 +90,8 @@ def main() -> None:
         ax[1, c].set_ylabel(r"$M/M_0$")
         for r in range(2):
             ax[r, c].set_xlabel(r"$t/\tau_R$")
-            ax[r, c].legend(frameon=False, fontsize=8, title=f"varying {what}")
+            if ax[r, c].get_legend_handles_labels()[0]:  # a sweep may be absent
+                ax[r, c].legend(frameon=False, fontsize=8, title=f"varying {what}")
     mm = np.geomspace(1, 100, 10)
     ax[0, 2].loglog(mm, 0.7 * mm ** -0.5, "k--", lw=0.8, label=r"$M^{-1/2}$")
     ax[0, 2].set_xlabel("M")
