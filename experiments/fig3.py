@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ from matplotlib.figure import Figure
 
 from torchrings import read_trajectory
 from torchrings.analysis import steady_state_mean
+from torchrings.config import replica_seeds
 from torchrings.sweep import find_jobs
 
 HERE = Path(__file__).parent / "fig3"
@@ -50,15 +52,14 @@ def steady_points(runs: Path, t_min: float | None, t_max: float | None = None,
             print(f"skipping {job.path}: no trajectory yet")
             continue
         lams = cfg.get("replica_Lambda") or [cfg["Lambda"]] * int(cfg["replicas"])
-        seeds = [int(cfg.get("seed", 0)) + s
-                 for s in cfg.get("replica_seed") or range(len(lams))]
+        seeds = replica_seeds(cfg)
         t = traj.observables["gamma"]["time"]
         keep = t <= t_max if t_max is not None else np.ones(t.shape, dtype=bool)
         t = t[keep]
         t0 = t_min if t_min is not None else 0.5 * t[-1]
         for b, lam in enumerate(lams):
             row = {"Pe": float(cfg["Pe"]), "Lambda": float(lam), "init": cfg["init"],
-                   "seed": int(seeds[b]), "t_final": float(t[-1])}
+                   "seed": seeds[b], "t_final": float(t[-1])}
             values = {}
             for name in OBSERVABLES:
                 v = traj.observables[name]["value"][keep]
@@ -81,6 +82,15 @@ def drift(y: np.ndarray, t: np.ndarray, t0: float) -> float:
     return float(np.nanmean(late) - np.nanmean(early)) if late.size and early.size else 0.0
 
 
+def mean_and_error(v: np.ndarray, e: np.ndarray) -> tuple[float, float]:
+    """Mean of independent runs' values ``v`` with the larger of two error bars: their
+    spread (``std / sqrt(n)``, n >= 2) and their own errors ``e`` combined
+    (``sqrt(sum e^2) / n``)."""
+    n = len(v)
+    spread = float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+    return float(v.mean()), max(spread, float(np.sqrt((e * e).sum()) / n))
+
+
 def aggregate(rows: list[dict]) -> list[dict]:
     """Average the seeds of each (Pe, Lambda, init): the mean of the runs' means, with
     the larger of two error bars, the seeds' spread (``std / sqrt(n)``, n >= 2) and the
@@ -90,15 +100,11 @@ def aggregate(rows: list[dict]) -> list[dict]:
         groups.setdefault((r["Pe"], r["Lambda"], r["init"]), []).append(r)
     out = []
     for (pe, lam, init), rs in sorted(groups.items()):
-        n = len(rs)
-        row = {"Pe": pe, "Lambda": lam, "init": init, "n_seeds": n,
+        row = {"Pe": pe, "Lambda": lam, "init": init, "n_seeds": len(rs),
                "t_final": min(r["t_final"] for r in rs)}
         for name in OBSERVABLES:
-            v = np.array([r[name] for r in rs])
-            e = np.array([r[f"{name}_err"] for r in rs])
-            spread = float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
-            row[name] = float(v.mean())
-            row[f"{name}_err"] = max(spread, float(np.sqrt((e * e).sum()) / n))
+            row[name], row[f"{name}_err"] = mean_and_error(
+                np.array([r[name] for r in rs]), np.array([r[f"{name}_err"] for r in rs]))
         row["gamma_drift"] = float(np.mean([r["gamma_drift"] for r in rs]))
         out.append(row)
     return out
@@ -125,11 +131,9 @@ def paired_steps(rows: list[dict]) -> list[dict]:
     out = []
     for (pe, init, lo, hi), de in sorted(steps.items()):
         d, e = np.array(de).T
-        n = len(d)
-        spread = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+        drop, err = mean_and_error(d, e)
         out.append({"Pe": pe, "init": init, "Lambda_lo": lo, "Lambda_hi": hi,
-                    "n_starts": n, "drop": float(d.mean()),
-                    "drop_err": max(spread, float(np.sqrt((e * e).sum()) / n))})
+                    "n_starts": len(d), "drop": drop, "drop_err": err})
     return out
 
 
@@ -208,13 +212,11 @@ def main() -> None:
     pes = sorted({r["Pe"] for r in rows})
     lams = sorted({r["Lambda"] for r in rows})
     # seeds run at several Lambda values (common starts), per Pe: the fourth row
-    common: dict[float, dict[int, int]] = {}
-    for pe, _, init, seed in series:
-        if init == "mixed":
-            common.setdefault(pe, {}).setdefault(seed, 0)
-            common[pe][seed] += 1
-    common = {pe: {s for s, n in c.items() if n > 1} for pe, c in common.items()}
-    common = {pe: c for pe, c in common.items() if c}
+    runs_per_start = Counter((pe, seed) for pe, _, init, seed in series if init == "mixed")
+    common: dict[float, set[int]] = {}
+    for (pe, seed), n in runs_per_start.items():
+        if n > 1:
+            common.setdefault(pe, set()).add(seed)
     rows_fig = 4 if common else 3
     fig = Figure(figsize=(13, 4.3 * rows_fig))
     FigureCanvasAgg(fig)
