@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
-
 import matplotlib
 
 matplotlib.use("Agg")
@@ -22,6 +20,7 @@ from torchrings.plotting import (  # noqa: E402
     TYPE_COLORS,
     draw_positions,
     draw_state,
+    find_ffmpeg,
     render_png,
     write_movie,
 )
@@ -108,7 +107,7 @@ def test_movie_errors(setup, tmp_path) -> None:
         write_movie([st], p, tmp_path / "movie.avi")
     with pytest.raises(ValueError, match="no frames"):
         write_movie([], p, tmp_path / "movie.gif")
-    if shutil.which("ffmpeg") is None:
+    if find_ffmpeg() is None:
         with pytest.raises(RuntimeError, match="ffmpeg"):
             write_movie([st], p, tmp_path / "movie.mp4")
     else:

@@ -10,7 +10,8 @@ radius ``R0``.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -134,6 +135,65 @@ def render_png(state: RingState, params: ModelParams, replica: int = 0,
     return figure_to_array(fig, alpha=alpha)
 
 
+def find_ffmpeg() -> str | None:
+    """The ffmpeg executable to use, or None where there is none.
+
+    In order: matplotlib's ``animation.ffmpeg_path`` (default ``ffmpeg``) found as a path
+    or on ``PATH``, ``ffmpeg`` on ``PATH``, then the binary that the optional
+    ``imageio-ffmpeg`` package ships (``pip install "torchrings[movie]"``).
+    """
+    from matplotlib import rcParams
+
+    configured = str(rcParams.get("animation.ffmpeg_path", "ffmpeg"))
+    for name in (configured, "ffmpeg"):
+        found = shutil.which(name)
+        if found:
+            return found
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        return None
+    try:
+        exe = imageio_ffmpeg.get_ffmpeg_exe()
+    except RuntimeError:  # the package is there but its binary is not
+        return None
+    return exe if shutil.which(exe) else None
+
+
+@contextmanager
+def ffmpeg_rc() -> Iterator[None]:
+    """matplotlib's ffmpeg writer pointed at :func:`find_ffmpeg` (if it found one)."""
+    import matplotlib
+
+    exe = find_ffmpeg()
+    with matplotlib.rc_context({"animation.ffmpeg_path": exe} if exe else {}):
+        yield
+
+
+def movie_writer(path: str | Path, fps: float) -> Any:
+    """A matplotlib movie writer for ``path``: Pillow for ``.gif``, ffmpeg (H.264,
+    yuv420p) for ``.mp4``. Use it inside ``with ffmpeg_rc():``, as :func:`write_movie`.
+
+    Raises:
+        ValueError: another suffix.
+        RuntimeError: ``.mp4`` and no ffmpeg (:func:`find_ffmpeg`).
+    """
+    from matplotlib import animation
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        return animation.PillowWriter(fps=fps)
+    if suffix != ".mp4":
+        raise ValueError(f"movie path {path} must end in .gif or .mp4")
+    if find_ffmpeg() is None:
+        raise RuntimeError(
+            f"cannot write {path}: MP4 needs ffmpeg, which was not found (not on PATH, "
+            f"no imageio-ffmpeg); pip install 'torchrings[movie]', or write a .gif")
+    return animation.FFMpegWriter(fps=fps, codec="libx264",
+                                  extra_args=["-pix_fmt", "yuv420p"])
+
+
 def write_movie(frames: Iterable[Frame], params: ModelParams, path: str | Path, fps: int = 10,
                 dpi: int = 80, figsize: tuple[float, float] = (6.0, 6.0),
                 edges: bool = True) -> Path:
@@ -146,7 +206,7 @@ def write_movie(frames: Iterable[Frame], params: ModelParams, path: str | Path, 
             a time, so a long run need not fit in memory as figures.
         params: model parameters (``R0``).
         path: output file; the suffix picks the writer: ``.gif`` (Pillow) or ``.mp4``
-            (ffmpeg, which must be on ``PATH`` or configured in matplotlib).
+            (ffmpeg: see :func:`find_ffmpeg`).
         fps: frames per second.
 
     Returns:
@@ -156,22 +216,8 @@ def write_movie(frames: Iterable[Frame], params: ModelParams, path: str | Path, 
         ValueError: unknown suffix, or no frames.
         RuntimeError: MP4 requested but ffmpeg is not available.
     """
-    from matplotlib import animation, rcParams
-
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".gif":
-        writer: animation.AbstractMovieWriter = animation.PillowWriter(fps=fps)
-    elif suffix == ".mp4":
-        ffmpeg = rcParams.get("animation.ffmpeg_path", "ffmpeg")
-        if shutil.which(ffmpeg) is None or not animation.FFMpegWriter.isAvailable():
-            raise RuntimeError(
-                f"cannot write {path}: MP4 needs ffmpeg, which was not found "
-                f"(animation.ffmpeg_path = {ffmpeg!r}); install ffmpeg or write a .gif")
-        writer = animation.FFMpegWriter(fps=fps, codec="libx264",
-                                        extra_args=["-pix_fmt", "yuv420p"])
-    else:
-        raise ValueError(f"movie path {path} must end in .gif or .mp4")
+    writer = movie_writer(path, fps)
 
     it = iter(frames)
     try:
@@ -195,7 +241,7 @@ def write_movie(frames: Iterable[Frame], params: ModelParams, path: str | Path, 
         title.set_text(text if text is not None else f"frame {k}")
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    with writer.saving(fig, str(path), dpi):
+    with ffmpeg_rc(), writer.saving(fig, str(path), dpi):
         show(first, 0)
         writer.grab_frame()
         for k, frame in enumerate(it, start=1):

@@ -82,11 +82,19 @@ def parse_duration(text: str) -> float:
     return float(m.group(1)) * {"": 1, "s": 1, "m": 60, "h": 3600, "d": 86400}[m.group(2)]
 
 
+#: Files that the picture commands (torchrings.plot, torchrings.movie) write into a job
+#: directory by default, and their temporary names: not a sign that the job is running.
+PICTURE_FILES = re.compile(r"^\.?(summary|movie)(\.tmp\d+)?\.(png|pdf|svg|mp4|gif)$")
+
+
 def newest_write(job_dir: Path) -> float | None:
-    """The newest modification time of any file under ``job_dir`` (None if it has none)."""
+    """The newest modification time of any file under ``job_dir`` (None if it has none),
+    leaving out the summary figure and movie (:data:`PICTURE_FILES`)."""
     newest = None
     for root, _dirs, files in os.walk(job_dir):
         for name in files:
+            if PICTURE_FILES.match(name):
+                continue
             try:
                 mtime = os.stat(os.path.join(root, name)).st_mtime
             except OSError:  # removed meanwhile (old checkpoints, temporary files)
