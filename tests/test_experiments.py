@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import os
 import subprocess
 import sys
@@ -19,7 +20,16 @@ TINY = ["N=12", "t_max=0.04", "log_every=0.01", "frame_every=0.02", "snapshot_ev
         "checkpoint_every=0.02", "progress_every=1000"]
 ANALYSIS = {"fig2": "fig2.py", "fig3": "fig3.py", "fig3_segregated": "fig3.py",
             "fig3_common_start": "fig3.py",
-            "fig4": "fig4.py", "fig4_ratio": "fig4.py"}
+            "fig4": "fig4.py", "fig4_ratio": "fig4.py", "fig4_size": "fig4.py"}
+FIG4_CSVS = {  # the columns of fig4.py's CSVs (fig4.csv's are fixed by issue 14)
+    "fig4.csv": ["job", "N", "Pe", "f", "replicas", "t_final", "fit_t_min", "fit_t_max",
+                 "gamma_exponent", "gamma_exponent_err", "M_exponent", "M_exponent_err"],
+    "fig4_local_slopes.csv": ["quantity", "N", "Pe", "f", "t", "lambda_eff",
+                              "lambda_eff_err", "replicas"],
+    "fig4_percolation.csv": ["job", "N", "Pe", "f", "t", "replicas", "c_in", "c_in_err",
+                             "spans", "extent", "extent_err", "phi", "r_in", "phi_interior",
+                             "phi_interior_err", "phi_interior_nominal"],
+}
 
 
 def _load_script(name: str):
@@ -27,6 +37,7 @@ def _load_script(name: str):
 
     spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # (dataclasses look their module up while being created)
     spec.loader.exec_module(mod)
     return mod
 
@@ -73,6 +84,86 @@ def test_experiment_runs_tiny_and_analyses(name: str, tmp_path: Path) -> None:
     pngs = list(fig_dir.glob("*.png"))
     assert len(pngs) == 1 and pngs[0].stat().st_size > 10_000
     assert list(fig_dir.glob("*.csv"))
+    if "fig4" in name:
+        for fname, columns in FIG4_CSVS.items():
+            with open(fig_dir / fname, newline="") as fh:
+                assert next(csv.reader(fh)) == columns, fname
+
+
+def _fake_fig4_job(root: Path, name: str, N: int, f: float, replicas: int, t_end: float,
+                   exponent: float, seed: int = 0) -> None:
+    """A job directory holding gamma = 0.7 t^exponent, M = 3 t^(-2 exponent) (1% noise)
+    and lattice frames, as ``python -m torchrings.run`` writes them."""
+    from omegaconf import OmegaConf
+
+    from torchrings.config import RunConfig
+    from torchrings.io.h5md import SegmentWriter
+    from torchrings.params import ModelParams
+    from torchrings.state import init_state
+
+    job = root / name
+    (job / ".hydra").mkdir(parents=True)
+    cfg = OmegaConf.to_container(OmegaConf.structured(RunConfig))
+    cfg.update(N=N, Pe=0.4, f=f, replicas=replicas, seed=seed, Lambda=10.0)
+    OmegaConf.save(OmegaConf.create(cfg), job / ".hydra" / "config.yaml")
+    p = ModelParams(N=N, f=f)
+    st = init_state(p, seed=seed, replicas=replicas)
+    w = SegmentWriter(job / "trajectory", st.types.numpy(), st.system.numpy(), cfg, "", p.R0)
+    rng = np.random.default_rng(seed)
+    for k in range(int(t_end) + 1):
+        t = max(float(k), 1.0)
+        noise = np.exp(0.01 * rng.standard_normal((2, replicas)))
+        w.add_observables(100 * k, float(k), {"gamma": 0.7 * t ** exponent * noise[0],
+                                              "M": 3.0 * t ** (-2 * exponent) * noise[1],
+                                              "c_in": np.full(replicas, 0.1)})
+        if k % 500 == 0:
+            w.add_frame(100 * k, float(k), st.positions.numpy())
+        if k % 1000 == 0 and k:
+            w.flush()
+    w.flush()
+
+
+def test_fig4_local_slopes_pooling_and_kept_rows(tmp_path: Path) -> None:
+    """fig4.py on synthetic power laws: the local slopes recover the exponents per N, the
+    replicas of one (N, Pe, f) are pooled over jobs with a repeated seed counted once,
+    and the rows of fig4.csv whose raw runs are gone are kept."""
+    runs, out = tmp_path / "runs", tmp_path / "fig"
+    _fake_fig4_job(runs, "+experiment=fig4,N=100,replicas=3", 100, 0.3, 3, 2000, -0.25)
+    _fake_fig4_job(runs, "+experiment=fig4_size,N=100,replicas=2", 100, 0.3, 2, 1000, -0.25)
+    _fake_fig4_job(runs, "+experiment=fig4,N=300,replicas=2", 300, 0.5, 2, 1000, -1 / 3)
+    out.mkdir()
+    old = {c: "1" for c in FIG4_CSVS["fig4.csv"]}
+    with open(out / "fig4.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(old))
+        w.writeheader()
+        w.writerows([{**old, "job": "gone"},
+                     {**old, "job": "+experiment=fig4,N=300,replicas=2"}])  # replaced
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "fig4.py"), "--runs",
+                           str(runs), "--out", str(out), "--t-min", "100"], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(out / "fig4.csv", newline="") as fh:
+        fits = list(csv.DictReader(fh))
+    assert [r["job"] for r in fits][0] == "gone" and len(fits) == 4
+    new = next(r for r in fits if r["job"] == "+experiment=fig4,N=300,replicas=2")
+    assert float(new["gamma_exponent"]) == pytest.approx(-1 / 3, abs=0.01)
+    with open(out / "fig4_local_slopes.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    small = [r for r in rows if r["quantity"] == "gamma" and r["N"] == "100"]
+    big = [r for r in rows if r["quantity"] == "M" and r["N"] == "300"]
+    assert small and big
+    # seeds 0, 1 of the second job repeat the first's: 3 replicas, not 5
+    assert {r["replicas"] for r in small} == {"3"}
+    for r, target in [(r, -0.25) for r in small] + [(r, 2 / 3) for r in big]:
+        assert float(r["lambda_eff"]) == pytest.approx(target, abs=0.01)
+        assert 0 < float(r["lambda_eff_err"]) < 0.01
+    assert max(float(r["t"]) for r in small) == pytest.approx(1000.0)  # window 562-1778
+    with open(out / "fig4_percolation.csv", newline="") as fh:
+        perc = list(csv.DictReader(fh))
+    assert {r["t"] for r in perc} == {"0.0", "500.0", "1000.0", "1500.0", "2000.0"}
+    for r in perc:  # lattice frames: the interior is at phi
+        assert float(r["phi_interior"]) == pytest.approx(0.895, rel=0.03)
 
 
 def test_fig4_curves_split_replicas_by_pe() -> None:

@@ -9,6 +9,9 @@
   bar from the spread over independent replicas.
 - :func:`replica_average`: mean, spread and standard error over replicas of aligned series,
   ignoring NaN (e.g. an undefined ``gamma``, see :mod:`torchrings.observables`).
+- :func:`local_slopes`: the effective exponent ``lambda_eff(t) = d ln y / d ln t`` of a
+  replica-averaged curve over log-spaced sliding windows, with an error bar from the spread
+  over replicas (how coarsening studies tell ``t^(-1/3)`` from ``t^(-1/4)``).
 
 NaN rule: NaN (and, for the power-law fit, non-positive) values are treated as missing data
 and dropped before any estimate; a result that cannot be formed is NaN, never an exception
@@ -431,3 +434,149 @@ def replica_average(series: ArrayLike | Sequence[ArrayLike]) -> ReplicaAverage:
         std = np.sqrt(var)
         stderr = np.where(count > 0, std / np.sqrt(np.maximum(count, 1)), np.nan)
     return ReplicaAverage(mean, std, stderr, count.astype(np.int64))
+
+
+# ---------------------------------------------------------------------- local slopes
+@dataclass(frozen=True)
+class LocalSlopes:
+    """Effective exponent ``lambda_eff = d ln y / d ln t`` in sliding windows.
+
+    Arrays of length ``W`` (one entry per window), except ``per_replica``.
+
+    Attributes:
+        t: geometric centre of each window, ``sqrt(t_lo t_hi)``.
+        t_lo, t_hi: the window edges (``t / t_lo = t_hi / t = 10^(window_decades/2)``).
+        slope: least-squares slope of ``log(mean_r y_r)`` vs ``log t`` in the window (the
+            replica-averaged curve, arithmetic mean over the replicas covering the window).
+        slope_err: standard error of the mean of the per-replica slopes in the same window,
+            ``std(ddof=1) / sqrt(replicas)``; NaN where fewer than 2 replicas cover it.
+        per_replica: ``(R, W)`` slope of each replica's own curve (NaN where it does not
+            cover the window).
+        replicas: number of replicas covering each window (with a finite slope).
+        n_points: number of time points inside each window (of the mean curve).
+    """
+
+    t: np.ndarray
+    t_lo: np.ndarray
+    t_hi: np.ndarray
+    slope: np.ndarray
+    slope_err: np.ndarray
+    per_replica: np.ndarray
+    replicas: np.ndarray
+    n_points: np.ndarray
+
+
+def local_slopes(t: ArrayLike, ys: ArrayLike | Sequence[ArrayLike],
+                 window_decades: float = 0.5, points_per_decade: int = 8,
+                 t_min: float | None = None, t_max: float | None = None,
+                 log_bins: int | None = 10, min_points: int = 4) -> LocalSlopes:
+    """Effective exponent ``lambda_eff(t) = d ln y / d ln t`` of replica-averaged curves.
+
+    The standard diagnostic of coarsening exponents (e.g. ``gamma ~ t^(-1/3)`` against
+    ``t^(-1/4)``, ``M ~ t^(2/3)`` against ``t^(1/2)``; MODEL.md, "What the paper reports",
+    Fig. 4): a constant ``lambda_eff`` over a late range of ``t`` is a power law, a drift
+    shows a crossover or a finite-size cut-off.
+
+    Windows: ``[t_c 10^(-w/2), t_c 10^(w/2)]`` with ``w = window_decades``, their centres
+    ``t_c`` on the fixed grid ``log10 t_c = k / points_per_decade`` (so curves of different
+    runs share their ``t`` values), every window lying inside ``[t_min, t_max]`` (default:
+    the positive times with data). Neighbouring windows overlap, so neighbouring values are
+    correlated; windows ``window_decades`` apart are independent.
+
+    In each window:
+
+    - a replica *covers* it when its finite data start at or before the window's first time
+      point and end at or after its last one (replicas of different lengths, NaN-padded,
+      drop out of the late windows instead of biasing the mean);
+    - ``slope``: least-squares fit (:func:`fit_power_law`, ``log_bins`` equal bins of
+      ``log t`` so that the window's decade is weighted evenly with linearly spaced times)
+      of ``log`` of the arithmetic mean over the covering replicas;
+    - ``slope_err``: the per-replica slopes are fitted the same way, and the error is the
+      standard error of their mean, ``std(ddof=1)/sqrt(R)``. This includes the time
+      correlations within each run and is, to first order in the replica spread, the error
+      of the slope of the mean curve. It is NaN with a single replica (no honest error bar
+      from one correlated run).
+
+    Args:
+        t: ``(T,)`` times (e.g. ``obs["gamma"]["time"]``).
+        ys: ``(R, T)`` series, one row per replica (or a 1-D series, or a list of series
+            NaN-padded at the end); non-positive and NaN values are missing data.
+        window_decades: window width in decades of ``t``.
+        points_per_decade: window centres per decade.
+        t_min, t_max: range the windows must lie in.
+        log_bins: bins per window for the fit (``None``: fit the raw points).
+        min_points: fewer time points than this in a window give NaN there.
+
+    Returns:
+        :class:`LocalSlopes`; empty arrays when the data span less than one window.
+    """
+    tt = np.asarray(t, dtype=np.float64).ravel()
+    Y = _stack(ys)
+    if Y.shape[1] != tt.size:
+        raise ValueError(f"t has {tt.size} points but the series have {Y.shape[1]}")
+    if window_decades <= 0 or points_per_decade < 1:
+        raise ValueError("local_slopes: window_decades must be > 0 and points_per_decade >= 1")
+    good = np.isfinite(Y) & (Y > 0) & np.isfinite(tt)[None, :] & (tt > 0)[None, :]
+    R = Y.shape[0]
+    empty = np.zeros(0)
+
+    def result(centres: np.ndarray, lo: np.ndarray, hi: np.ndarray, sl: np.ndarray,
+               err: np.ndarray, per: np.ndarray, reps: np.ndarray, npts: np.ndarray
+               ) -> LocalSlopes:
+        return LocalSlopes(centres, lo, hi, sl, err, per, reps.astype(np.int64),
+                           npts.astype(np.int64))
+
+    none = result(empty, empty, empty, empty, empty, np.zeros((R, 0)), empty, empty)
+    if not good.any():
+        return none
+    has = good.any(axis=0)
+    lo_t = float(tt[has].min()) if t_min is None else max(float(t_min), float(tt[has].min()))
+    hi_t = float(tt[has].max()) if t_max is None else min(float(t_max), float(tt[has].max()))
+    if not (lo_t > 0 and hi_t > lo_t):
+        return none
+    half = 0.5 * window_decades
+    eps = 1e-9
+    k0 = math.ceil((math.log10(lo_t) + half) * points_per_decade - eps)
+    k1 = math.floor((math.log10(hi_t) - half) * points_per_decade + eps)
+    if k1 < k0:
+        return none
+    lc = np.arange(k0, k1 + 1) / points_per_decade
+    centres = 10.0 ** lc
+    w_lo, w_hi = 10.0 ** (lc - half), 10.0 ** (lc + half)
+    # first/last time with finite data, per replica
+    idx = np.arange(tt.size)
+    first = np.array([tt[idx[g][0]] if g.any() else np.inf for g in good])
+    last = np.array([tt[idx[g][-1]] if g.any() else -np.inf for g in good])
+    W = centres.size
+    slope = np.full(W, np.nan)
+    per = np.full((R, W), np.nan)
+    npts = np.zeros(W)
+    reps = np.zeros(W)
+    tol = 1e-9
+    for w in range(W):
+        a, b = w_lo[w] * (1 - tol), w_hi[w] * (1 + tol)
+        inside = (tt >= a) & (tt <= b) & has
+        npts[w] = int(inside.sum())
+        if npts[w] < min_points:
+            continue
+        t_first, t_last = float(tt[inside].min()), float(tt[inside].max())
+        cover = (first <= t_first) & (last >= t_last)
+        if not cover.any():
+            continue
+        mean = replica_average(np.where(good[cover], Y[cover], np.nan)).mean
+        npts[w] = int((inside & np.isfinite(mean)).sum())
+        if npts[w] < min_points:
+            continue
+        slope[w] = fit_power_law(tt, mean, a, b, y0=1.0, log_bins=log_bins).exponent
+        for r in np.flatnonzero(cover):
+            per[r, w] = fit_power_law(tt, np.where(good[r], Y[r], np.nan), a, b, y0=1.0,
+                                      log_bins=log_bins).exponent
+        reps[w] = int(np.isfinite(per[:, w]).sum())
+    fin = np.isfinite(per)
+    cnt = fin.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.where(fin, per, 0.0)
+        m = z.sum(axis=0) / np.maximum(cnt, 1)
+        var = (np.where(fin, per - m, 0.0) ** 2).sum(axis=0) / np.maximum(cnt - 1, 1)
+        err = np.where(cnt > 1, np.sqrt(var) / np.sqrt(np.maximum(cnt, 1)), np.nan)
+    return result(centres, w_lo, w_hi, slope, err, per, reps, npts)

@@ -15,7 +15,11 @@ device and in the floating dtype of the state (CPU or CUDA, float32 or float64):
   (``sum s^2 / sum s``), the largest cluster, ``c_in = N_largest / N_1`` and
   ``c_out = 1 - c_in`` (the binodal of MODEL.md);
 - health diagnostics: mean and spread of the signed shoelace ring area and of the ring
-  perimeter.
+  perimeter;
+- frame analyses for the figures (not logged during runs): :func:`type1_spanning`, whether
+  the largest type-1 cluster spans the arena (percolation at 50:50, paper Fig. 4), and
+  :func:`interior_packing_fraction`, the packing fraction away from the soft wall, to set
+  beside the nominal ``phi``.
 
 Undefined values (the rule, applied per replica):
 
@@ -32,7 +36,9 @@ gives bit-for-bit the same neighbour table as when it is measured alone.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -347,3 +353,171 @@ def observables(state: RingState, params: ModelParams | Sequence[ModelParams]
     if state.n_systems > 1:
         return per
     return {k: (int(v[0]) if k in INTEGER_KEYS else float(v[0])) for k, v in per.items()}
+
+
+# ---------------------------------------------------------------------- frame analyses
+#: Default angular separation (radians) two wall-band rings of one cluster must reach for
+#: the cluster to span the arena: within 45 degrees of antipodal.
+SPAN_MIN_ANGLE = 0.75 * math.pi
+
+
+@dataclass(frozen=True)
+class Spanning:
+    """Whether the largest type-1 cluster of one frame spans the arena.
+
+    Attributes:
+        spans: the cluster holds rings in the wall band (centres at ``|R| >= R0 - band``) at
+            two angles at least ``min_angle`` apart (see :func:`type1_spanning`).
+        c_in: ``N_largest / N_1``, the fraction of type-1 rings in the largest cluster
+            (MODEL.md's ``c_in``; NaN without type-1 rings).
+        largest: size of the largest type-1 cluster.
+        N1: number of type-1 rings.
+        extent: the cluster's largest extent (its diameter, the maximum over directions of
+            the spread of its centres' projections) divided by the arena diameter ``2 R0``.
+        wall_angle: largest angular separation, in ``[0, pi]``, between two of its rings in
+            the wall band (NaN with fewer than two there).
+        wall_rings: number of its rings in the wall band.
+    """
+
+    spans: bool
+    c_in: float
+    largest: int
+    N1: int
+    extent: float
+    wall_angle: float
+    wall_rings: int
+
+
+def _as_tensor(x: np.ndarray | torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
+    return t.detach().cpu().to(dtype) if dtype is not None else t.detach().cpu()
+
+
+def type1_spanning(centres: np.ndarray | torch.Tensor, types: np.ndarray | torch.Tensor,
+                   R0: float, cutoff: float = 5.0, band: float | None = None,
+                   min_angle: float = SPAN_MIN_ANGLE, n_directions: int = 180) -> Spanning:
+    """Does the largest type-1 cluster of one frame (one replica) span the arena?
+
+    The clusters are MODEL.md's ("Observables"): connected components of the type-1 rings
+    with ``|R_j - R_k| <= cutoff`` (``P0/2 = 5 sigma``), from :func:`ring_neighbor_table`
+    and :func:`connected_components`, as logged in ``c_in``. The largest one (ties: the one
+    with the smallest ring index) is tested.
+
+    Criterion (the disc's version of "a cluster touching two opposite sides of the box"):
+    the cluster *spans* when it has ring centres in the wall band ``|R| >= R0 - band`` at
+    two polar angles at least ``min_angle`` apart (default ``3 pi / 4``: within 45 degrees
+    of antipodal). The default band is ``2 cutoff = P0 = 10 sigma``, about two and a half
+    ring diameters: the type-1 rings shun the wall (``Lambda_1M = 12 Lambda_bar``,
+    ``Lambda_2M = 0``), so a type-1 domain that crosses the arena typically ends one
+    wetting layer of type-2 rings short of it; a band of one neighbour distance would miss
+    those. Two band rings at angles ``>= 3 pi / 4`` apart lie at least
+    ``2 (R0 - band) sin(3 pi / 8) ~ 1.85 (R0 - band)`` apart (0.77 of the diameter at
+    N = 1000, 0.87 at N = 10^4). A compact domain, or one that touches the wall on one
+    side only, does not span. ``extent`` is reported beside it for other thresholds.
+
+    Args:
+        centres: ``(N, 2)`` ring centres of one replica (e.g. ``ring_centres`` of a frame).
+        types: ``(N,)`` ring types in {1, 2}.
+        R0: arena radius (``ModelParams.R0``).
+        cutoff: ring-neighbour distance (``neighbor_cutoff(params)``, ``P0/2``).
+        band: width of the wall band (default ``2 cutoff``).
+        min_angle: the angular separation that counts as opposite sides.
+        n_directions: directions over ``[0, pi)`` for ``extent`` (relative error
+            ``<= 1 - cos(pi / (2 n_directions))``, 4e-5 for 180).
+
+    Returns:
+        :class:`Spanning`.
+    """
+    c = _as_tensor(centres, torch.float64)
+    ty = _as_tensor(types).to(torch.int64)
+    if c.ndim != 2 or c.shape[1] != 2 or ty.shape != (c.shape[0],):
+        raise ValueError(f"centres must be (N, 2) and types (N,), got {tuple(c.shape)} and "
+                         f"{tuple(ty.shape)}")
+    band = 2.0 * cutoff if band is None else float(band)
+    red = ty == 1
+    N1 = int(red.sum())
+    if N1 == 0:
+        return Spanning(False, math.nan, 0, 0, math.nan, math.nan, 0)
+    labels = connected_components(ring_neighbor_table(c, cutoff), red)
+    lab = labels[red]
+    roots, counts = torch.unique(lab, return_counts=True)
+    best = roots[counts == counts.max()].min()
+    members = c[labels == best].numpy()
+    largest = int(members.shape[0])
+    ang = np.pi * np.arange(n_directions) / n_directions
+    proj = members @ np.stack([np.cos(ang), np.sin(ang)])
+    extent = float((proj.max(axis=0) - proj.min(axis=0)).max()) / (2.0 * R0)
+    r = np.hypot(members[:, 0], members[:, 1])
+    wall = members[r >= R0 - band]
+    wall_angle = math.nan
+    if wall.shape[0] >= 2:
+        phi = np.unique(np.round(np.arctan2(wall[:, 1], wall[:, 0]), 4))  # <= 6e4 angles
+        d = np.abs(phi[:, None] - phi[None, :])  # pairwise, band rings only (~ R0 / sigma)
+        wall_angle = float(np.minimum(d, 2 * np.pi - d).max())
+    spans = bool(np.isfinite(wall_angle) and wall_angle >= min_angle)
+    return Spanning(spans, largest / N1, largest, N1, extent, wall_angle, int(wall.shape[0]))
+
+
+@dataclass(frozen=True)
+class InteriorDensity:
+    """Packing fraction inside ``|r| < r_in`` of one replica.
+
+    Attributes:
+        phi: area of ring material inside the disc of radius ``r_in`` over ``pi r_in^2``,
+            each ring's measured area ``|A_j| + n pi sigma^2 / 8`` (shoelace area plus the
+            half-particles outside the polygon, MODEL.md's ``A_r`` with the actual ``A_j``)
+            shared equally among its ``n`` particles and counted by particle.
+        phi_nominal: the same with every ring at the nominal ``A_r = A0 + n pi sigma^2/8``,
+            i.e. ``A_r`` times the number density of particles inside over ``n``; differs
+            from ``phi`` by the rings' compression.
+        r_in: the radius used.
+        rings: number of rings inside (particles inside divided by ``n``).
+    """
+
+    phi: float
+    phi_nominal: float
+    r_in: float
+    rings: float
+
+
+def interior_packing_fraction(positions: np.ndarray | torch.Tensor, R0: float,
+                              A_r: float, sigma: float = 1.0,
+                              margin: float = 10.0) -> InteriorDensity:
+    """Packing fraction of one replica away from the wall, to report beside ``phi``.
+
+    ``phi`` (MODEL.md) is nominal: ``N A_r / (pi R0^2)``. With the soft wall the outer rings
+    spill past ``R0``, so the interior is less dense than ``phi``. This measures it inside
+    ``r_in = R0 - margin`` (default margin ``10 sigma = P0``, about two and a half ring
+    diameters, beyond the layer that feels the wall).
+
+    Estimator: every particle carries ``1/n`` of its ring's area
+    ``a_j = |A_j| + n pi sigma^2 / 8`` (the signed shoelace area of :func:`ring_areas`
+    plus the half-particles outside the polygon, as in MODEL.md's ``A_r``), and
+    ``phi = sum_{i: |r_i| < r_in} a_{j(i)} / n / (pi r_in^2)``. Counting particles rather
+    than whole rings by their centre splits the rings that straddle ``r_in``, which lowers
+    the noise from the boundary. For rings on the initial hexagonal lattice (area ``A0``,
+    spacing ``sqrt(2 A_r / (phi sqrt 3))``) it returns ``phi`` up to that boundary noise.
+
+    Args:
+        positions: ``(N, n, 2)`` particle positions of one replica.
+        R0: arena radius.
+        A_r: nominal ring area ``ModelParams.A_r`` (for ``phi_nominal``).
+        sigma: particle diameter.
+        margin: ``r_in = R0 - margin``.
+
+    Returns:
+        :class:`InteriorDensity`.
+    """
+    pos = _as_tensor(positions, torch.float64)
+    if pos.ndim != 3 or pos.shape[-1] != 2:
+        raise ValueError(f"positions must be (N, n, 2), got {tuple(pos.shape)}")
+    r_in = float(R0) - float(margin)
+    if r_in <= 0:
+        raise ValueError(f"margin = {margin} leaves no interior in R0 = {R0}")
+    n = pos.shape[1]
+    a = ring_areas(pos).abs() + n * math.pi * sigma**2 / 8.0
+    inside = (pos * pos).sum(-1) < r_in * r_in  # (N, n)
+    k = inside.sum(dim=1).to(torch.float64)
+    disc = math.pi * r_in * r_in
+    return InteriorDensity(float((k * a).sum()) / n / disc, float(k.sum()) / n * A_r / disc,
+                           r_in, float(k.sum()) / n)
