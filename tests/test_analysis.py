@@ -369,3 +369,15 @@ def test_interior_packing_fraction_counts_particles_exactly() -> None:
     assert d.phi == pytest.approx(1.5 * p.A_r / (np.pi * 20.0**2), rel=1e-12)
     with pytest.raises(ValueError, match="interior"):
         interior_packing_fraction(np.stack([inside]), R0=5.0, A_r=p.A_r, margin=10.0)
+
+
+def test_spanning_c_in_is_the_logged_observable() -> None:
+    """type1_spanning uses the clusters of observables(): the same c_in and largest."""
+    from torchrings.observables import observables
+
+    p = ModelParams(N=500, f=0.5)
+    st = init_state(p, seed=3)
+    obs = observables(st, p)
+    span = type1_spanning(ring_centres(st.positions), st.types, p.R0, neighbor_cutoff(p))
+    assert span.c_in == obs["c_in"] and span.largest == obs["largest"]
+    assert span.N1 == obs["N1"] == 250
