@@ -3,9 +3,16 @@
 # The schema (types, defaults) is torchrings/config.py:RunConfig.
 defaults:
   - run_schema
+  - override hydra/job_logging: torchrings
   - _self_
 
 hydra:
+  # .hydra/ and run.log are written by the runner once it holds the job's lock and has
+  # accepted the config (torchrings/run.py), never by a refused run
+  output_subdir: null
+  callbacks:
+    jobdir_check:  # an impossible or unwritable job directory: one line, exit 2
+      _target_: torchrings.jobdir_check.JobDirCheck
   job:
     chdir: false
     config:

@@ -198,11 +198,12 @@ def dense_state_2(dense_params) -> RingState:
     return dense_config(dense_params, seed=1, noise=0.2, push_out=0.8, dent_every=3)
 
 
-def wait_for(cond, timeout: float) -> bool:
-    """Poll ``cond()`` every 20 ms until it is true (True) or ``timeout`` s pass (False)."""
+def wait_for(cond, timeout: float, interval: float = 0.02) -> bool:
+    """Poll ``cond()`` every ``interval`` s until it is true (True) or ``timeout`` s pass
+    (False)."""
     t0 = time.time()
     while time.time() - t0 < timeout:
         if cond():
             return True
-        time.sleep(0.02)
+        time.sleep(interval)
     return False

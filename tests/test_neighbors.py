@@ -104,7 +104,9 @@ def test_simulation_overflow_after_compression_via_load_state_dict():
     cap0 = sim.nlist.capacity
     d = sim.state_dict()
     d["state"]["positions"] = d["state"]["positions"] * 0.75  # a compressed system
-    sim.load_state_dict(d)
+    sim.load_state_dict(d)  # the list comes back at its saved positions ...
+    assert sim.nlist.capacity == cap0
+    sim.step()  # ... and the compressed state, far from them, is rebuilt at once
     assert sim.nlist.capacity > cap0
     assert_table_exact(sim.nlist.table, as_numpy(sim.nlist.reference), sim.nlist.radius, p.n)
     sim.run(5)

@@ -46,7 +46,9 @@ def test_step_capacity_only_grows_and_resumes():
     cap0 = sim.step_pairs.capacity
     d = sim.state_dict()
     d["state"]["positions"] = d["state"]["positions"] * 0.8  # compressed: more neighbours
-    sim.load_state_dict(d)
+    sim.load_state_dict(d)  # the list comes back at its saved positions ...
+    assert sim.step_pairs.capacity == cap0
+    sim.step()  # ... and is rebuilt for the compressed state at the first step
     cap1 = sim.step_pairs.capacity
     # K0 only grows; between changes of K0 the overflow shape only grows
     assert cap1[0] > cap0[0] or (cap1[1] >= cap0[1] and cap1[2] >= cap0[2])

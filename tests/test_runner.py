@@ -20,7 +20,7 @@ from torchrings import read_trajectory
 from torchrings.io.checkpoint import list_checkpoints, load_checkpoint
 
 SMALL = ["N=30", "dtype=float64", "log_every=0.2", "frame_every=0.5", "snapshot_every=1",
-         "checkpoint_every=0.5", "progress_every=1000"]
+         "checkpoint_every=0.5", "progress_every=1000", "summary=false"]
 DEFAULT_JOB = "N=30,dtype=float64"  # the job directory: the identity-defining overrides
 
 
@@ -34,7 +34,7 @@ def run(args: list[str], cwd: Path, check: bool = True, **kw) -> subprocess.Comp
 
 
 def events(job: Path) -> EventAccumulator:
-    ea = EventAccumulator(str(job / "tensorboard"),
+    ea = EventAccumulator(str(job),
                           size_guidance={"scalars": 0, "images": 0, "tensors": 0})
     ea.Reload()
     return ea
@@ -92,6 +92,16 @@ def test_multirun_two_jobs_write_tensorboard_and_h5md(tmp_path: Path) -> None:
         assert list(traj.steps) == [0, 50, 100]
         assert list(traj.observables["gamma"]["step"]) == list(range(0, 101, 20))
         assert float(traj.parameters["Pe"]) == float(name.split(",")[1].split("=")[1])
+
+
+def test_finished_job_writes_its_summary_figure(tmp_path: Path) -> None:
+    from PIL import Image
+
+    job = tmp_path / "job"
+    out = run([*SMALL[:-1], "t_max=0.5", f"hydra.run.dir={job}"], cwd=tmp_path)
+    assert f"summary figure: {job / 'summary.png'}" in out.stdout + out.stderr
+    with Image.open(job / "summary.png") as im:
+        assert im.size[0] > 600 and im.size[1] > 300
 
 
 def test_kill9_then_resume_is_bitwise_equal(tmp_path: Path) -> None:
@@ -191,7 +201,8 @@ def test_mismatched_checkpoint_is_refused_and_nothing_lost(tmp_path: Path) -> No
     job = tmp_path / "job"
     run([*SMALL, "t_max=0.5", f"hydra.run.dir={job}"], cwd=tmp_path)
     before = {p: p.read_bytes() for p in job.rglob("*") if p.is_file()
-              and ".hydra" not in p.parts and p.suffix != ".log"}
+              and p.name != ".lock" and p.suffix != ".log"}  # .hydra/ included
+    assert any(".hydra" in p.parts for p in before)
     proc = run([*SMALL, "t_max=0.5", "Lambda=1.5", f"hydra.run.dir={job}"], cwd=tmp_path,
                check=False)
     assert proc.returncode == 2
@@ -214,7 +225,7 @@ def test_sigterm_writes_checkpoint_and_resumes(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "torchrings.run", *args], cwd=tmp_path,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     assert wait_for(lambda: any((job / "trajectory").glob("*")) or
-                     (job / "tensorboard").is_dir(), 120)
+                     any(job.glob("events.out.tfevents.*")), 120)
     time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)

@@ -29,7 +29,7 @@ from torchrings.status import main as status_main
 from torchrings.status import sweep_status
 
 SMALL = ["N=30", "dtype=float64", "log_every=0.2", "frame_every=0.5", "snapshot_every=1000",
-         "checkpoint_every=0.5", "progress_every=1000"]
+         "checkpoint_every=0.5", "progress_every=1000", "summary=false"]
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -60,7 +60,7 @@ def final(job: Path) -> dict:
 
 
 def tb_scalars(job: Path, tag: str) -> list[tuple[int, float]]:
-    ea = EventAccumulator(str(job / "tensorboard"), size_guidance={"scalars": 0})
+    ea = EventAccumulator(str(job), size_guidance={"scalars": 0})
     ea.Reload()
     return [(e.step, e.value) for e in ea.Scalars(tag)]
 

@@ -8,6 +8,8 @@ The data's path: :mod:`params` (ModelParams) -> :mod:`state` (RingState, init_st
 
 from __future__ import annotations
 
+# first: in the runner's process this catches the stop signals before torch is imported
+from . import stopsignals as _stopsignals  # noqa: F401, I001
 from .forces import energy_terms, force_terms, forces, tension_contacts
 from .observables import observables, observables_per_replica
 from .params import ModelParams

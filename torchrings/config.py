@@ -26,7 +26,7 @@ from .params import PER_REPLICA_KEYS, ModelParams
 NON_IDENTITY_KEYS = (
     "t_max", "log_every", "frame_every", "snapshot_every", "checkpoint_every",
     "keep_checkpoints", "progress_every", "resume", "device", "compile", "threads",
-    "check_every", "out", "cluster",
+    "check_every", "out", "cluster", "summary",
 )
 
 
@@ -53,6 +53,7 @@ class JobConfig:
     keep_checkpoints: int = 3
     progress_every: float = 10.0
     resume: str = "auto"
+    summary: bool = True
     # --- performance
     compile: bool = False
     threads: int = 0
@@ -83,7 +84,7 @@ def _physics_fields() -> list[tuple[str, Any, Any]]:
 RunConfig = dataclasses.make_dataclass("RunConfig", _physics_fields(), bases=(JobConfig,))
 RunConfig.__doc__ = "Every key of ``python -m torchrings.run`` (README, configuration reference)."
 PHYSICS_KEYS = tuple(ModelParams.field_names())
-RESUME_MODES = ("auto", "never", "must")
+RESUME_MODES = ("auto", "never", "must", "restart")
 
 
 def to_dict(cfg: DictConfig | dict) -> dict[str, Any]:
@@ -164,6 +165,24 @@ def identity_hash(ident: dict[str, Any]) -> str:
     """A short stable hash of a job identity."""
     blob = json.dumps(ident, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def canonical_identity(ident: dict[str, Any]) -> dict[str, Any]:
+    """An identity with its physics resolved (``eps_A = None`` and ``eps_A = 350`` at
+    ``eps_P = 10`` are the same job), for comparing identities; the hash and the job
+    directory keep the keys as given."""
+    out = dict(ident)
+    try:
+        resolved = ModelParams(**{k: ident[k] for k in PHYSICS_KEYS if k in ident}).to_dict()
+    except (TypeError, ValueError):
+        return out
+    out.update({k: resolved[k] for k in PHYSICS_KEYS if k in ident})
+    return out
+
+
+def same_identity(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """True when two identities define the same job (after :func:`canonical_identity`)."""
+    return a == b or canonical_identity(a) == canonical_identity(b)
 
 
 def identity_diff(a: dict[str, Any], b: dict[str, Any]) -> list[str]:

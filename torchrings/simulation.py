@@ -31,6 +31,16 @@ SPEED_MARGIN = 1.5
 #: every ~20; 1.0 gave the fastest eager and compiled steps (re-checked against 0.8 on
 #: 2026-12-15 with the cheaper compiled rebuild: RESULTS.md, "Latest").
 DEFAULT_SKIN = 1.0
+#: Divergence threshold (in sigma): the most any particle may move in one step. Stable
+#: runs stay far below it (the fastest particles of a dense 10^4-ring system move about
+#: 0.17 sigma a step at dt = 0.01: benchmarks/RESULTS.md); a step beyond it has already
+#: invalidated the Verlet list, so the run is stopped (:class:`Divergence`).
+MAX_STEP_MOTION = 1.0
+
+
+class Divergence(RuntimeError):
+    """The system blew up: non-finite positions, or a particle moved more than
+    :data:`MAX_STEP_MOTION` sigma in one step (the message names the step and dt)."""
 
 
 class Simulation:
@@ -89,6 +99,7 @@ class Simulation:
         self._step_capacity: tuple[int, int, int] | None = None
         self._pairs: PairData | None = None
         self._disp2: torch.Tensor | None = None
+        self._disp: float | None = None  # float(d2) ** 0.5, read each step (check_every 1)
         self._disp_for: torch.Tensor | None = None
         self._since_check = 0
         self._dmax2: torch.Tensor | None = None  # interval maxima, check_every > 1
@@ -117,20 +128,22 @@ class Simulation:
             self._pairs = self.step_pairs.pair_data()
         return self._pairs
 
-    def rebuild_neighbours(self) -> None:
-        """Rebuild the Verlet list now (also done automatically when needed)."""
+    def rebuild_neighbours(self, at: torch.Tensor | None = None) -> None:
+        """Rebuild the Verlet list now (also done automatically when needed), from the
+        current positions or from ``at`` (a checkpoint's list positions)."""
         s = self.state
+        x = s.positions if at is None else at.to(s.device, s.dtype)
         nl = self.nlist
         self.step_pairs = self._pairs = None  # free the old tables before the build
         same_ring = self.params.sigma + nl.skin
         sp = None
         if self.compiled:  # two compiled passes; None when too dense for them
-            sp = compiled_step_pairs(s.positions, s.system, s.n_systems, s.types, nl.radius,
+            sp = compiled_step_pairs(x, s.system, s.n_systems, s.types, nl.radius,
                                      same_ring, self._step_capacity, nl.placement_margin)
         if sp is not None:
-            nl.mark_built(s.positions, s.system, s.n_systems)
+            nl.mark_built(x, s.system, s.n_systems)
         else:
-            nl.build(s.positions, s.system, s.n_systems)
+            nl.build(x, s.system, s.n_systems)
             sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
                             s.n_per_ring, s.types, same_ring, self._step_capacity)
         self.step_pairs = sp
@@ -138,11 +151,13 @@ class Simulation:
         if not self.compiled:
             self.step_pairs.prepare_eager(self._block, self.coeffs.eps_adh, s.dtype)
         self._pairs = None
-        self._disp2 = None
+        self._disp2 = self._disp = None
         self._dmax2 = self._vmax2 = None
 
     def _displacement(self) -> float:
         x = self.state.positions
+        if self._disp is not None and self._disp_for is x:
+            return self._disp
         if self._disp2 is not None and self._disp_for is x:
             return float(self._disp2) ** 0.5
         return float(self.nlist.max_displacement(x))
@@ -168,6 +183,8 @@ class Simulation:
         speed = float(self._vmax2) ** 0.5 if self._vmax2 is not None else 0.0
         self._dmax2 = self._vmax2 = None
         disp = self._displacement()
+        if not (speed <= self._max_motion and worst == worst and disp == disp):
+            self._diverged(speed if speed == speed else None)
         if max(worst, disp) > half:
             raise RuntimeError(
                 f"a particle moved {max(worst, disp):.3f} > skin/2 = {half} from the list "
@@ -217,6 +234,41 @@ class Simulation:
             self._dmax2 = d2 if self._dmax2 is None else torch.maximum(self._dmax2, d2)
             self._vmax2 = v2 if self._vmax2 is None else torch.maximum(self._vmax2, v2)
         self.state = replace(s, positions=x, theta=theta, step=s.step + 1)
+        self._disp = None
+        if self.check_every == 1:  # the rebuild check reads d2 anyway: one sync per step
+            self._disp = float(d2) ** 0.5
+            if not self._disp <= 0.5 * self.nlist.skin + self._max_motion:
+                self._diverged(self._disp - 0.5 * self.nlist.skin)
+
+    @property
+    def _max_motion(self) -> float:
+        return MAX_STEP_MOTION * self.params.sigma
+
+    def _diverged(self, motion: float | None) -> None:
+        p = self.params
+        what = ("positions are not finite (NaN or inf)" if motion is None or
+                not motion == motion or motion == float("inf") else
+                f"a particle moved more than {motion:.3g} sigma in one step (stable runs: "
+                f"< {MAX_STEP_MOTION:g})")
+        raise Divergence(
+            f"the system diverged at step {self.state.step} (t = {self.time:g}): {what}; "
+            f"dt = {p.dt:g} is likely too large for the stiffness (eps_P = {p.eps_P:g}, "
+            f"eps_A = {p.eps_A:g}, eps_c = {p.eps_c:g})")
+
+    def check_health(self) -> None:
+        """Raise :class:`Divergence` unless the state is finite and no step since the
+        last check moved a particle more than :data:`MAX_STEP_MOTION` sigma.
+
+        One host sync; the runner calls it before it measures, writes frames or
+        checkpoints, so no diverged state is ever recorded or kept as good.
+        """
+        s = self.state
+        if not bool(torch.isfinite(s.positions).all() & torch.isfinite(s.theta).all()):
+            self._diverged(None)
+        if self.check_every > 1 and self._vmax2 is not None:
+            v = float(self._vmax2) ** 0.5
+            if not v <= self._max_motion:
+                self._diverged(v)
 
     def run(self, steps: int, callback: Callable[[Simulation], None] | None = None,
             every: int = 1) -> RingState:
@@ -238,25 +290,41 @@ class Simulation:
     def state_dict(self) -> dict[str, object]:
         """Everything a bit-exact continuation needs (``torch.load(weights_only=True)``).
 
-        The Verlet list is rebuilt on load; saving rebuilds it too, so the continued
-        and the uninterrupted run build the same table from the same positions. The
-        list's capacity is saved so that the table keeps its shape.
+        Saving changes nothing: the Verlet list is stored as the positions it was built
+        at (with its capacity), and :meth:`load_state_dict` builds the same table from
+        them, so a run continued from a checkpoint is bit for bit the run that never
+        stopped, whenever the checkpoint was taken. The displacement read for the next
+        rebuild check and the interval maxima of ``check_every > 1`` are kept too.
         """
-        self.rebuild_neighbours()
+        nl = self.nlist
+        x = self.state.positions
+        disp = self._disp if self._disp is not None and self._disp_for is x else None
+        if disp is None and self._disp2 is not None and self._disp_for is x:
+            disp = float(self._disp2) ** 0.5
+        listed = self.step_pairs is not None and nl.reference is not None
         return {
             "state": self.state.state_dict(),
             "generators": [g.get_state() for g in self.generators],
             "seeds": list(self.seeds),
-            "neighbours": {"skin": self.nlist.skin, "check_every": self.check_every,
-                           "step_capacity": list(self._step_capacity),
-                           **self.nlist.bookkeeping()},
+            "neighbours": {"skin": nl.skin, "check_every": self.check_every,
+                           "step_capacity": (list(self._step_capacity)
+                                             if self._step_capacity is not None else None),
+                           **nl.bookkeeping()},
+            "list_positions": nl.reference.detach().cpu().clone() if listed else None,
+            "displacement": disp,  # informative: load_state_dict recomputes it
+            "interval_max": [None if v is None else float(v)
+                             for v in (self._dmax2, self._vmax2)],
             "since_check": self._since_check,
             "next_check": self._next_check,
             "speed": self._speed,
         }
 
     def load_state_dict(self, d: dict[str, object]) -> None:
-        """Restore from :meth:`state_dict` (same parameters and replica layout)."""
+        """Restore from :meth:`state_dict` (same parameters and replica layout).
+
+        Checkpoints written before ``list_positions`` was kept (their save rebuilt the
+        list) rebuild it from the saved positions, which is what their run did.
+        """
         st = RingState.from_state_dict(d["state"])
         if st.positions.shape != self.state.positions.shape:
             raise ValueError(f"checkpoint positions {tuple(st.positions.shape)} do not match "
@@ -269,12 +337,25 @@ class Simulation:
         nb = d["neighbours"]
         self.nlist.skin = float(nb["skin"])
         self.nlist.capacity = int(nb["capacity"])
-        self.nlist.n_builds = int(nb["n_builds"])
-        self.nlist.n_grows = int(nb["n_grows"])
         self.check_every = int(nb["check_every"])
         self._since_check = int(d["since_check"])
         self._next_check = int(d.get("next_check", 1))
         self._speed = float(d.get("speed", 0.0))
         cap = nb.get("step_capacity")
         self._step_capacity = tuple(int(v) for v in cap) if cap is not None else None
-        self.rebuild_neighbours()
+        listed = d.get("list_positions", "legacy")
+        if isinstance(listed, str):  # legacy: the save rebuilt the list at these positions
+            self.rebuild_neighbours()
+        elif listed is not None:
+            self.rebuild_neighbours(at=listed)
+            # the displacement from the list positions, as the step computes it (so it
+            # equals the saved one bit for bit, and is right for an edited state too)
+            x = self.state.positions
+            dx = x - self.nlist.reference
+            self._disp2, self._disp_for = (dx * dx).sum(-1).max(), x
+            dev, dt = self.state.device, self.state.dtype
+            dmax, vmax = d.get("interval_max", [None, None])
+            self._dmax2 = None if dmax is None else torch.tensor(dmax, device=dev, dtype=dt)
+            self._vmax2 = None if vmax is None else torch.tensor(vmax, device=dev, dtype=dt)
+        self.nlist.n_builds = int(nb["n_builds"])
+        self.nlist.n_grows = int(nb["n_grows"])

@@ -13,10 +13,18 @@ with ``value`` float32 ``(frames, R, n, 2)`` (one row per ring of n particles, c
 gzip), ``/particles/rings/{id,species,system}`` ``(R,)``, ``/particles/rings/box``,
 ``/observables/<name>/{step,time,value}`` (``value`` ``(k,)`` or ``(k, B)`` for B
 replicas), ``/parameters`` (the resolved config as attributes and as YAML).
+
+Every segment written is listed in ``trajectory/index.json`` (:data:`MANIFEST`) with
+its step range, size and SHA-256; :func:`verify_segments` checks the files against it,
+and :func:`read_segments` names a missing, truncated or altered segment
+(:class:`TrajectoryError`) instead of leaving a silent gap.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +37,58 @@ from .. import __version__
 from .atomic import atomic_write
 
 SEGMENT = re.compile(r"^seg_(\d{12})_(\d{12})\.h5$")
+#: The list of segments written, with their checksums.
+MANIFEST = "index.json"
+#: Where damaged segments are moved (kept, not deleted).
+DAMAGED_DIR = "damaged"
+
+
+class TrajectoryError(Exception):
+    """A trajectory with a missing, truncated or altered segment (the message names it)."""
+
+    def __init__(self, problems: list[SegmentProblem]) -> None:
+        self.problems = problems
+        names = "; ".join(f"{p.path} ({p.reason})" for p in problems)
+        super().__init__(f"damaged trajectory: {names}")
+
+
+@dataclass
+class SegmentProblem:
+    """A segment that is listed but missing, or present but unreadable or altered."""
+
+    path: Path
+    first: int
+    last: int
+    reason: str
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(directory: Path) -> dict[str, dict[str, Any]]:
+    """Segment name -> ``{"first", "last", "bytes", "sha256"}`` (empty if none yet).
+
+    A manifest that cannot be parsed is treated as absent (the segments are then only
+    checked for readability).
+    """
+    path = Path(directory) / MANIFEST
+    try:
+        data = json.loads(path.read_text())
+        return dict(data["segments"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def write_manifest(directory: Path, segments: dict[str, dict[str, Any]]) -> None:
+    """Atomically replace the manifest of ``directory``."""
+    blob = json.dumps({"format": 1, "segments": dict(sorted(segments.items()))}, indent=1)
+    atomic_write(Path(directory) / MANIFEST, lambda tmp: Path(tmp).write_text(blob))
 
 
 def _attr(value: Any) -> Any:
@@ -77,14 +137,32 @@ class SegmentWriter:
         if not self.pending:
             return None
         steps = self._steps()
-        path = self.directory / f"seg_{min(steps):012d}_{max(steps):012d}.h5"
-        atomic_write(path, self._write)
+        first, last = min(steps), max(steps)
+        path = self.directory / f"seg_{first:012d}_{last:012d}.h5"
+        entry: dict[str, Any] = {}
+
+        def write(tmp: Path) -> None:
+            # HDF5 writes into memory and Python writes the file: a full disk then fails
+            # one plain write() instead of leaving h5py objects that cannot be closed
+            # (they crashed the interpreter at exit)
+            buffer = io.BytesIO()
+            self._write(buffer)
+            data = buffer.getvalue()
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+            entry.update(first=first, last=last, bytes=len(data),
+                         sha256=hashlib.sha256(data).hexdigest())
+
+        atomic_write(path, write)
+        manifest = read_manifest(self.directory)
+        manifest[path.name] = entry
+        write_manifest(self.directory, manifest)
         self._frames.clear()
         self._obs.clear()
         return path
 
-    def _write(self, path: Path) -> None:
-        with h5py.File(path, "w") as h5:
+    def _write(self, target: Any) -> None:
+        with h5py.File(target, "w") as h5:
             meta = h5.create_group("h5md")
             meta.attrs["version"] = np.array([1, 1])
             meta.create_group("author").attrs["name"] = "torchrings"
@@ -133,13 +211,62 @@ def list_segments(directory: Path) -> list[tuple[int, int, Path]]:
 
 
 def truncate_after(directory: Path, step: int) -> int:
-    """Remove segments holding data after ``step`` (they will be regenerated)."""
+    """Remove segments holding data after ``step`` (they will be regenerated), and their
+    manifest entries."""
     removed = 0
     for _, last, path in list_segments(directory):
         if last > step:
             path.unlink()
             removed += 1
+    manifest = read_manifest(directory)
+    kept = {k: v for k, v in manifest.items() if int(v["last"]) <= step}
+    if kept != manifest:
+        write_manifest(directory, kept)
     return removed
+
+
+def _readable(path: Path) -> str | None:
+    """None if ``path`` opens as an HDF5 segment, else the reason."""
+    try:
+        with h5py.File(path, "r") as h5:
+            h5["particles/rings/species"][()]
+            for g in h5["observables"].values():
+                g["value"][()]
+            if "position" in h5["particles/rings"]:
+                h5["particles/rings/position/value"][()]
+        return None
+    except Exception as err:  # truncated or garbled HDF5
+        return f"unreadable: {str(err).splitlines()[0] if str(err) else type(err).__name__}"
+
+
+def verify_segments(directory: Path, up_to: int | None = None) -> list[SegmentProblem]:
+    """The damaged segments of ``directory``: listed in the manifest but missing, or
+    present with another size or checksum, or (not listed: written before manifests
+    existed) not readable. ``up_to``: only segments whose first step is at most it."""
+    directory = Path(directory)
+    manifest = read_manifest(directory)
+    present = {p.name: (first, last, p) for first, last, p in list_segments(directory)}
+    problems = []
+    for name, e in manifest.items():
+        first, last = int(e["first"]), int(e["last"])
+        if up_to is not None and first > up_to:
+            continue
+        path = directory / name
+        if name not in present:
+            problems.append(SegmentProblem(path, first, last, "missing"))
+        elif path.stat().st_size != int(e["bytes"]):
+            problems.append(SegmentProblem(path, first, last,
+                                           f"truncated or altered: {path.stat().st_size} "
+                                           f"bytes, {e['bytes']} written"))
+        elif file_digest(path) != e["sha256"]:
+            problems.append(SegmentProblem(path, first, last, "checksum mismatch"))
+    for name, (first, last, path) in present.items():
+        if name in manifest or (up_to is not None and first > up_to):
+            continue
+        reason = _readable(path)
+        if reason is not None:
+            problems.append(SegmentProblem(path, first, last, reason))
+    return sorted(problems, key=lambda p: p.first)
 
 
 @dataclass
@@ -172,13 +299,28 @@ def _dedupe(step: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
     return (step[keep],) + tuple(a[order][keep] for a in arrays)
 
 
-def read_segments(directory: Path) -> Trajectory:
-    """Read and join every complete segment of ``directory``."""
+def read_segments(directory: Path, on_damage: str = "raise") -> Trajectory:
+    """Read and join every segment of ``directory``, after checking them against the
+    manifest (:func:`verify_segments`).
+
+    Args:
+        on_damage: ``"raise"``: a missing, truncated or altered segment raises
+            :class:`TrajectoryError` naming it; ``"skip"``: read the intact segments
+            only (the gap is then in the data).
+    """
+    if on_damage not in ("raise", "skip"):
+        raise ValueError(f"on_damage = {on_damage!r} is invalid: allowed raise, skip")
+    problems = verify_segments(directory)
+    if problems and on_damage == "raise":
+        raise TrajectoryError(problems)
+    bad = {p.path.name for p in problems}
     steps, times, frames = [], [], []
     obs: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     types = system = None
     parameters: dict[str, Any] = {}
     for _, _, path in list_segments(directory):
+        if path.name in bad:
+            continue
         with h5py.File(path, "r") as h5:
             rings = h5["particles/rings"]
             types = rings["species"][()]
