@@ -14,6 +14,7 @@ import pytest
 import torch
 from conftest import wait_for
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
 from tensorboard.plugins.hparams import plugin_data_pb2
 
 from torchrings import read_trajectory
@@ -66,6 +67,9 @@ def test_multirun_two_jobs_write_tensorboard_and_h5md(tmp_path: Path) -> None:
     run(["-m", "Pe=0.2,0.4", *SMALL, "t_max=1", f"out={tmp_path / 'out'}"], cwd=tmp_path)
     jobs = sorted(p.name for p in (tmp_path / "out").iterdir() if p.is_dir())
     assert jobs == ["N=30,Pe=0.2,dtype=float64", "N=30,Pe=0.4,dtype=float64"]
+    # `tensorboard --logdir out` lists each job under its directory's name
+    mux = EventMultiplexer().AddRunsFromDirectory(str(tmp_path / "out"))
+    assert sorted(mux.Runs()) == jobs
     for name in jobs:
         job = tmp_path / "out" / name
         ea = events(job)
@@ -134,6 +138,8 @@ def test_kill9_then_resume_is_bitwise_equal(tmp_path: Path) -> None:
         assert np.array_equal(ta.observables[name]["value"], tb.observables[name]["value"])
     tb_steps = [e.step for e in events(job_b).Scalars("gamma")]
     assert tb_steps == list(range(0, 601, 20))  # strictly increasing, no gap or duplicate
+    mux = EventMultiplexer().AddRunsFromDirectory(str(tmp_path / "b"))
+    assert list(mux.Runs()) == [DEFAULT_JOB]  # the resumed job is still one run
 
     again = run([*args, f"out={tmp_path / 'b'}"], cwd=tmp_path)
     assert "complete" in again.stdout + again.stderr
