@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter
 
 from torchrings import read_trajectory
 from torchrings.analysis import (
@@ -385,6 +386,7 @@ def plot(a: argparse.Namespace, glist: list[Group], means: dict, slopes: dict, g
             ylab = r"$\lambda_{\rm eff}$ of " + (r"$\gamma$" if name == "gamma" else "$M$")
             ax[r + 2, c].set_ylabel(ylab)
             ax[r + 2, c].set_xscale("log")
+            ax[r + 2, c].xaxis.set_minor_formatter(NullFormatter())  # less than a decade
             for v, s, lst in zip(CANDIDATES[name], CANDIDATE_NAMES[name], ("--", ":"),
                                  strict=True):
                 ax[r + 2, c].axhline(v, color="k", ls=lst, lw=0.8, label=s)

@@ -9,7 +9,8 @@ running shows what it has checkpointed so far.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -177,3 +178,15 @@ class JobView:
 
         text = f"N = {p.N}, f = {p.f:g}, Pe = {val('Pe')}, Lambda = {val('Lambda')}"
         return text + (f", {self.replicas} replicas" if self.replicas > 1 else "")
+
+
+def run_cli(prog: str, make: Callable[[], Path]) -> int:
+    """A picture command's ending: print the file ``make()`` wrote and return 0, or print
+    its :class:`JobError` as one line ``<prog>: error: ...`` and return 2."""
+    try:
+        out = make()
+    except JobError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr, flush=True)
+        return 2
+    print(out, flush=True)
+    return 0

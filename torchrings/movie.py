@@ -28,7 +28,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 
-from .jobview import JobError, JobView
+from .jobview import JobError, JobView, run_cli
 from .plotting import (
     EDGE_COLORS,
     TYPE_COLORS,
@@ -200,13 +200,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="of a batched job, the replica to show, or several (0,2,3) in a "
                          "grid, or all (default: all)")
     a = ap.parse_args(argv)
-    try:
-        out = render_movie(a.job_dir, a.output, every=a.every, fps=a.fps, replicas=a.replica)
-    except JobError as err:
-        print(f"torchrings.movie: error: {err}", file=sys.stderr, flush=True)
-        return 2
-    print(out, flush=True)
-    return 0
+    return run_cli("torchrings.movie", lambda: render_movie(
+        a.job_dir, a.output, every=a.every, fps=a.fps, replicas=a.replica))
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import warnings
 from pathlib import Path
 
@@ -24,7 +23,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .jobview import JobError, JobView
+from .jobview import JobError, JobView, run_cli
 from .plotting import draw_positions
 
 SUFFIXES = (".png", ".pdf", ".svg")
@@ -145,13 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--replica", type=int, default=0, metavar="B",
                     help="of a batched job, the replica whose last frame is drawn (default 0)")
     a = ap.parse_args(argv)
-    try:
-        out = write_summary(a.job_dir, a.output, replica=a.replica)
-    except JobError as err:
-        print(f"torchrings.plot: error: {err}", file=sys.stderr, flush=True)
-        return 2
-    print(out, flush=True)
-    return 0
+    return run_cli("torchrings.plot", lambda: write_summary(a.job_dir, a.output,
+                                                            replica=a.replica))
 
 
 if __name__ == "__main__":
