@@ -430,12 +430,14 @@ class Job:
             step, path = self.newest
             kept = (f"the newest valid checkpoint is {path} (step {step}, "
                     f"t = {step * self.dt:g})")
+            if isinstance(err, Divergence):
+                kept += ", its state checked good"
         else:
             kept = "no checkpoint was written yet"
         if isinstance(err, OutputError):
             return JobFailure(f"{err}; {kept}; free space (or fix the error) and re-run the "
                               "same command to resume", EXIT_OUTPUT)
-        return JobFailure(f"{err}; {kept}, its state checked good", EXIT_DIVERGED)
+        return JobFailure(f"{err}; {kept}", EXIT_DIVERGED)
 
     def _run(self) -> dict[str, float]:
         cfg = self.cfg
