@@ -1,5 +1,10 @@
 """Forces against -autograd of the energies, the tension against an explicit loop,
-and the independent reference vectors of /work/shared/reference."""
+and the independent reference vectors of /work/shared/reference.
+
+The per-term tests are parametrized over the registry ``torchrings.forces.TERMS``: a
+registered term is checked against ``-autograd`` of its energy, against the O(P^2)
+energy of MODEL.md's table (:func:`brute_energies`, which must hold it) and against its
+value on the table of all pairs (an O(P^2) search: its range is covered)."""
 
 from __future__ import annotations
 
@@ -10,12 +15,16 @@ import os
 import numpy as np
 import pytest
 import torch
-from conftest import REFERENCE_DIR, as_numpy, dense_config, make_state, situations
+from conftest import REFERENCE_DIR, as_numpy, brute_pairs, dense_config, make_state, situations
 
 import torchrings as tr
 from torchrings import ModelParams
+from torchrings.forces import TERMS, PairData, conservative_terms, pair_data
 
-CONSERVATIVE = ("perimeter", "area", "core", "adhesion", "wall")
+#: MODEL.md's terms (the registry holds at least these, in this order).
+MODEL_TERMS = ("perimeter", "area", "core", "adhesion", "wall", "tension")
+CONSERVATIVE = tuple(t.name for t in conservative_terms())
+ALL_TERMS = tuple(t.name for t in TERMS)
 
 
 def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -79,10 +88,24 @@ def test_dense_configuration_covers_every_situation(dense_params, dense_state, d
         assert sit["inverted_rings"] == 0, sit
 
 
+# ---------------------------------------------------------------------- the registry
+def test_registry_holds_the_model_md_terms():
+    names = [t.name for t in TERMS]
+    assert len(set(names)) == len(names)
+    assert [k for k in names if k in MODEL_TERMS] == list(MODEL_TERMS)
+    assert set(CONSERVATIVE) >= set(MODEL_TERMS) - {"tension"}
+    for t in TERMS:
+        for name in t.params:
+            assert name in ModelParams.field_names(), (t.name, name)
+        if t.pair_range is not None:
+            assert t.pair_range in ModelParams.field_names(), t.name
+
+
 # ---------------------------------------------------------------------- autograd
+@pytest.mark.parametrize("term", CONSERVATIVE)
 @pytest.mark.parametrize("wall_form", ["sigma", "literal"])
 @pytest.mark.parametrize("which", ["dense_state", "dense_state_2"])
-def test_forces_equal_minus_autograd(which, wall_form, dense_params, request):
+def test_forces_equal_minus_autograd(which, wall_form, term, dense_params, request):
     p = dense_params.replace(wall_form=wall_form)
     state = request.getfixturevalue(which)
     f = tr.force_terms(state, p)
@@ -91,16 +114,44 @@ def test_forces_equal_minus_autograd(which, wall_form, dense_params, request):
     assert set(e) == set(CONSERVATIVE)
     x2 = state.positions.clone().requires_grad_()
     eb = brute_energies(x2, p, wall_form)
-    for term in CONSERVATIVE:
-        assert f[term].shape == state.positions.shape
-        assert f[term].dtype == torch.float64
-        g = neg_grad(e[term], x)
-        gb = neg_grad(eb[term], x2)
-        assert float(gb.abs().max()) > 0, term  # every term is active here
-        assert rel_err(f[term], g) < 1e-10, term
-        # and against the independent O(P^2) energy of the MODEL.md table
-        assert rel_err(f[term], gb) < 1e-10, term
-        assert float(e[term].detach()) == pytest.approx(float(eb[term].detach()), rel=1e-12), term
+    assert f[term].shape == state.positions.shape
+    assert f[term].dtype == torch.float64
+    g = neg_grad(e[term], x)
+    gb = neg_grad(eb[term], x2)
+    assert float(gb.abs().max()) > 0, term  # every term is active here
+    assert rel_err(f[term], g) < 1e-10, term
+    # and against the independent O(P^2) energy of the MODEL.md table
+    assert rel_err(f[term], gb) < 1e-10, term
+    assert float(e[term].detach()) == pytest.approx(float(eb[term].detach()), rel=1e-12), term
+
+
+def all_pairs(state) -> PairData:
+    """Every non-bonded pair of ``state`` (an O(P^2) table: no range at all)."""
+    x = as_numpy(state.positions).reshape(-1, 2)
+    ok = brute_pairs(x, float("inf"), state.n_per_ring)
+    P = ok.shape[0]
+    table = torch.full((P, max(int(ok.sum(1).max()), 1)), P, dtype=torch.int64)
+    for i in range(P):
+        js = np.nonzero(ok[i])[0]
+        table[i, :len(js)] = torch.from_numpy(js)
+    return pair_data(table, state.types, state.n_per_ring)
+
+
+@pytest.mark.parametrize("term", ALL_TERMS)
+@pytest.mark.parametrize("which", ["dense_state", "dense_state_2"])
+def test_terms_on_all_pairs_equal_the_neighbour_table(which, term, dense_params, request):
+    """Each term on the table of all pairs equals its value on the neighbour table (whose
+    radius is ``params.cutoff``, the largest registered range): nothing is cut off."""
+    state = request.getfixturevalue(which)
+    full = all_pairs(state)
+    f = tr.force_terms(state, dense_params)[term]
+    fa = tr.force_terms(state, dense_params, pairs=full)[term]
+    assert float(fa.abs().max()) > 0, term
+    assert rel_err(f, fa) < 1e-12, term
+    if term in CONSERVATIVE:
+        e = float(tr.energy_terms(state, dense_params)[term])
+        ea = float(tr.energy_terms(state, dense_params, pairs=full)[term])
+        assert e == pytest.approx(ea, rel=1e-12), term
 
 
 def test_literal_wall_differs_from_sigma_wall(dense_params, dense_state):
@@ -113,7 +164,7 @@ def test_literal_wall_differs_from_sigma_wall(dense_params, dense_state):
 
 def test_forces_is_sum_of_terms(dense_params, dense_state):
     f = tr.force_terms(dense_state, dense_params)
-    total = sum(f[k] for k in ("perimeter", "area", "core", "adhesion", "wall", "tension"))
+    total = sum(f[k] for k in ALL_TERMS)
     assert rel_err(tr.forces(dense_state, dense_params), total) < 1e-13
 
 

@@ -10,7 +10,8 @@ import torch
 
 import torchrings as tr
 from torchrings import ModelParams
-from torchrings.forces import step_force, step_pairs
+from torchrings.kernels import step_force
+from torchrings.step_table import step_pairs
 
 
 def _sim(params, state, **kw):
@@ -25,7 +26,7 @@ def test_step_force_equals_public_forces_with_overflow():
     sim = _sim(p, tr.init_state(p, seed=3), seed=3)
     sim.run(40)  # a deformed, dense configuration
     s = sim.state
-    sim.rebuild_neighbours()
+    sim.rebuild_neighbors()
     want = tr.forces(s, p)
     nl = sim.nlist
     for cap in (None, (1, 1, 16)):

@@ -1,5 +1,5 @@
 """The compiled build of the step table (``torchrings.step_table``) against the eager
-build (``neighbour_pairs`` + ``step_pairs``): the same table, bit for bit."""
+build (``neighbor_pairs`` + ``step_pairs``): the same table, bit for bit."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import torch
 
 import torchrings as tr
 from torchrings import ModelParams
-from torchrings.forces import step_pairs
 from torchrings.neighbors import VerletList, cell_runs
 from torchrings.step_table import (
     _popcount,
     compiled_step_pairs,
     run_length,
+    step_pairs,
     word_dtype,
 )
 

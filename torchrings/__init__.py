@@ -1,9 +1,11 @@
 """torchrings: active deformable rings in PyTorch (MODEL.md).
 
 The data's path: :mod:`params` (ModelParams) -> :mod:`state` (RingState, init_state)
--> :mod:`neighbors` (cell list, Verlet table) -> :mod:`forces` (terms and energies)
--> :mod:`integrate` (Euler-Maruyama) -> :mod:`simulation` (Simulation) ->
-:mod:`observables` -> writers (:mod:`run`).
+-> :mod:`neighbors` (cell list, Verlet list and its rebuild policy) -> :mod:`forces`
+(the registry of terms: energies, forces, public API) -> :mod:`step_table` (the step's
+neighbour table) -> :mod:`kernels` (the step's fused force) -> :mod:`integrate`
+(Euler-Maruyama) -> :mod:`simulation` (Simulation) -> :mod:`observables` -> writers
+(:mod:`run`).
 """
 
 from __future__ import annotations

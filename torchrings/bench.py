@@ -136,10 +136,10 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
-    from .forces import INDEX_MASK
     from .params import ModelParams
     from .simulation import DEFAULT_SKIN, Simulation
     from .state import RingState
+    from .step_table import INDEX_MASK
 
     rss_import = _rss_mib()
     device, dtype = cfg["device"], getattr(torch, cfg["dtype"])
@@ -154,18 +154,18 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
         torch.cuda.reset_peak_memory_stats()
 
     build = {"n": 0, "s": 0.0}
-    inner = sim.rebuild_neighbours
+    inner = sim.rebuild_neighbors
 
     def timed_rebuild() -> None:
         _sync(device)
         t0 = time.perf_counter()
-        with torch.profiler.record_function("rebuild_neighbours"):
+        with torch.profiler.record_function("rebuild_neighbors"):
             inner()
         _sync(device)
         build["n"] += 1
         build["s"] += time.perf_counter() - t0
 
-    sim.rebuild_neighbours = timed_rebuild  # type: ignore[method-assign]
+    sim.rebuild_neighbors = timed_rebuild  # type: ignore[method-assign]
 
     # first steps: compilation (compiled mode) and allocator warm-up, not timed
     t0 = time.perf_counter()
@@ -228,7 +228,7 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
 
 
 def _profile(sim: Any, steps: int, device: str) -> str:
-    """torch.profiler table of ``steps`` steps (rebuilds appear as ``rebuild_neighbours``)."""
+    """torch.profiler table of ``steps`` steps (rebuilds appear as ``rebuild_neighbors``)."""
     from torch.profiler import ProfilerActivity, profile
 
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.startswith("cuda")

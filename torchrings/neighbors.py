@@ -1,6 +1,6 @@
 """Neighbour search: a sort-based cell list feeding a Verlet list.
 
-The search (:func:`neighbour_pairs`) sorts the points by cell (:func:`cell_runs`), so that
+The search (:func:`neighbor_pairs`) sorts the points by cell (:func:`cell_runs`), so that
 the cells of one grid row of a point's stencil are one contiguous run of the sorted order; each
 point's candidates are its runs, enumerated exactly (no padding to the fullest
 cell), filtered by distance and compacted. Time and memory are O(P) (points are
@@ -10,8 +10,9 @@ From it, :func:`radius_table` and :attr:`VerletList.table` give the padded table
 shape ``(P, K)`` with sentinel index ``P`` in unused slots (as in JAX-MD and HOOMD), each
 row sorted ascending. It is a *full* list (each pair in both rows), so forces are
 gathered row-wise with no scatter: deterministic and free of atomics. The simulation's
-step uses a narrower table derived from the same pairs (see :mod:`torchrings.forces`,
-``StepPairs``); the padded table is materialised only when asked for.
+step uses a narrower table derived from the same pairs (see :mod:`torchrings.step_table`,
+``StepPairs``); the padded table is materialised only when asked for. The
+:class:`VerletList` also holds its rebuild policy (:meth:`VerletList.update`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ BUILD_CHUNK = 1 << 14
 #: Cells per cutoff length: 2 gives a 5 x 5 stencil of cells of half the cutoff, which
 #: holds about 30% fewer candidates than the 3 x 3 stencil of cells of the cutoff.
 CELLS_PER_CUTOFF = 2
+#: With ``check_every > 1``: factor on the last seen per-step displacement when planning
+#: the next check (the list must last until then).
+SPEED_MARGIN = 1.5
 
 
 def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
@@ -108,7 +112,7 @@ def cell_runs(points: torch.Tensor, radius: float,
     order, ``sx, sy`` the sorted coordinates and ``start, length`` (int32,
     ``(2 CELLS_PER_CUTOFF + 1, P)``, sorted order) the runs of the sorted order that hold
     the cells of each stencil row of each point (:func:`cell_sort`, then ``runs``:
-    :func:`stencil_runs` or its compiled form). Used by :func:`neighbour_pairs` and by
+    :func:`stencil_runs` or its compiled form). Used by :func:`neighbor_pairs` and by
     the compiled build (:mod:`torchrings.step_table`).
     """
     order, sp, scid, shape, starts, ends = cell_sort(points, radius)
@@ -117,7 +121,7 @@ def cell_runs(points: torch.Tensor, radius: float,
             start.contiguous(), length.to(torch.int32).contiguous())
 
 
-def neighbour_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = None
+def neighbor_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """All ordered pairs ``(i, j)``, ``i != j``, with ``|x_i - x_j| <= cutoff``.
 
@@ -247,7 +251,7 @@ def radius_table(points: torch.Tensor, cutoff: float, capacity: int = 0,
     if P == 0:
         return torch.empty(0, max(capacity, 1), dtype=torch.int64,
                            device=points.device), 0
-    i, j, _, group = neighbour_pairs(points, cutoff, ring_size)
+    i, j, _, group = neighbor_pairs(points, cutoff, ring_size)
     count = torch.bincount(i, minlength=P)
     max_count = int(count.max()) if i.numel() else 0
     table = pairs_to_table(i, j, P, max(capacity, max_count, 1), group=group)
@@ -276,11 +280,21 @@ def table_sets(table: torch.Tensor) -> list[set[int]]:
 
 
 class VerletList:
-    """A Verlet list with a skin over the particles of a :class:`RingState`.
+    """A Verlet list with a skin over the particles of a :class:`RingState`, and its
+    rebuild policy.
 
-    Holds the pairs within ``cutoff + skin`` at the last build; it is rebuilt when
-    some particle has moved more than ``skin / 2`` since then. ``capacity`` (the row
-    width K of :attr:`table`) only grows, so that shapes change rarely.
+    Holds the pairs within ``cutoff + skin`` at the last build; it must be rebuilt
+    before some particle has moved more than ``skin / 2`` since then. ``capacity`` (the
+    row width K of :attr:`table`) only grows, so that shapes change rarely.
+
+    The policy (:meth:`update`, called before each step, and :meth:`record`, after it):
+    with ``check_every = 1`` the displacement from the list positions (which the step
+    computes anyway) is read every step and the list rebuilt when it exceeds ``skin/2``.
+    With ``check_every > 1`` (no host sync per step) the largest displacement and the
+    largest per-step motion since the last check are kept on the device; the check
+    after next is planned from the last seen speed (times :data:`SPEED_MARGIN`) so that
+    no particle leaves ``skin/2`` unnoticed, and if one did anyway a ``RuntimeError`` is
+    raised (never a silently missed pair).
 
     Attributes:
         cutoff: interaction range (``max(sigma, l_adh, l_Lambda)``).
@@ -288,21 +302,32 @@ class VerletList:
         ring_size: particles per ring (for the bonded exclusion).
         capacity: current row width K (grown with ``growth`` headroom on overflow).
         growth: factor of headroom given when the capacity grows.
+        check_every: steps between rebuild checks, at most (see above).
         reference: the ``(R, n, 2)`` positions of the last build.
         pair_i, pair_j, pair_d2, pair_group: the compact pair list of the last build
-            (see :func:`neighbour_pairs`); ``counts`` the neighbours of each particle.
+            (see :func:`neighbor_pairs`); ``counts`` the neighbours of each particle.
         n_builds, n_grows: builds so far, capacity growths so far.
+        since_check, next_check, speed: steps since the last check, steps from it to the
+            next one, the largest per-step motion seen at the last check.
+        disp2, disp_for: the squared displacement of the positions ``disp_for`` from the
+            list positions (a 0-d tensor, from the step); ``disp`` its root as a float
+            (read each step with ``check_every = 1``).
+        dmax2, vmax2: ``check_every > 1``: the largest squared displacement and per-step
+            motion since the last check (0-d tensors on the device), or None.
     """
 
     def __init__(self, cutoff: float, skin: float, ring_size: int, capacity: int = 0,
-                 growth: float = 1.25) -> None:
+                 growth: float = 1.25, check_every: int = 1) -> None:
         if not skin > 0:
             raise ValueError(f"skin = {skin} is invalid: allowed range is skin > 0")
+        if check_every < 1:
+            raise ValueError(f"check_every = {check_every} is invalid: allowed range is >= 1")
         self.cutoff = float(cutoff)
         self.skin = float(skin)
         self.ring_size = int(ring_size)
         self.capacity = int(capacity)
         self.growth = float(growth)
+        self.check_every = int(check_every)
         self.reference: torch.Tensor | None = None
         self.n_builds = 0
         self.n_grows = 0
@@ -311,6 +336,14 @@ class VerletList:
         self.counts: torch.Tensor | None = None
         self._table: torch.Tensor | None = None
         self._pending: tuple[torch.Tensor, int] | None = None
+        self.since_check = 0
+        self.next_check = 1
+        self.speed = 0.0
+        self.disp2: torch.Tensor | None = None
+        self.disp: float | None = None
+        self.disp_for: torch.Tensor | None = None
+        self.dmax2: torch.Tensor | None = None
+        self.vmax2: torch.Tensor | None = None
 
     def __repr__(self) -> str:
         return (f"VerletList(cutoff={self.cutoff}, skin={self.skin}, ring_size="
@@ -335,6 +368,7 @@ class VerletList:
         self._search(positions, system, n_systems)
         self.reference = positions.detach().clone()
         self.n_builds += 1
+        self._forget_motion()
 
     def mark_built(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int
                    ) -> None:
@@ -345,6 +379,7 @@ class VerletList:
         self.reference = positions.detach().clone()
         self._pending = (system, n_systems)
         self.n_builds += 1
+        self._forget_motion()
 
     def ensure_pairs(self) -> None:
         """Search the pairs of the last :meth:`mark_built` positions if not done yet."""
@@ -367,7 +402,7 @@ class VerletList:
         self._table = None
         self._pending = None
         check_finite(pts)
-        i, j, d2, group = neighbour_pairs(pts.reshape(P, 2), self.radius, ring_size=n)
+        i, j, d2, group = neighbor_pairs(pts.reshape(P, 2), self.radius, ring_size=n)
         counts = torch.bincount(i, minlength=P)
         max_count = int(counts.max()) if i.numel() else 0
         if max_count > self.capacity:
@@ -384,13 +419,96 @@ class VerletList:
         """Largest particle displacement since the last build (a 0-d tensor)."""
         return (positions - self.reference).norm(dim=-1).max()
 
-    def needs_rebuild(self, positions: torch.Tensor) -> bool:
-        """True when the list is missing or some particle moved more than skin/2."""
-        if self.reference is None or (self.pair_i is None and self._pending is None):
-            return True
-        if self.reference.shape != positions.shape:
-            return True
-        return bool(self.max_displacement(positions) > 0.5 * self.skin)
+    # ------------------------------------------------------------------ rebuild policy
+    def _forget_motion(self) -> None:
+        self.disp2 = self.disp = None
+        self.dmax2 = self.vmax2 = None
+
+    def is_built_for(self, positions: torch.Tensor) -> bool:
+        """True when the list was built, for positions of this shape."""
+        return self.reference is not None and self.reference.shape == positions.shape
+
+    def displacement(self, positions: torch.Tensor) -> float:
+        """Largest displacement of ``positions`` since the last build (from the step's
+        ``d2`` when it was recorded for them, else computed: a host sync)."""
+        if self.disp is not None and self.disp_for is positions:
+            return self.disp
+        if self.disp2 is not None and self.disp_for is positions:
+            return float(self.disp2) ** 0.5
+        return float(self.max_displacement(positions))
+
+    def record(self, before: torch.Tensor, after: torch.Tensor, d2: torch.Tensor
+               ) -> float | None:
+        """After a step from ``before`` to ``after``: keep ``d2``, the largest squared
+        displacement of ``after`` from the list positions (0-d, computed by the step).
+
+        With ``check_every = 1`` returns its root (one host sync per step, which the
+        rebuild check needs anyway); otherwise updates the device-side interval maxima
+        (no sync) and returns None.
+        """
+        self.disp2, self.disp_for = d2, after
+        self.disp = None
+        if self.check_every > 1:
+            dx = after - before
+            v2 = (dx * dx).sum(-1).max()
+            self.dmax2 = d2 if self.dmax2 is None else torch.maximum(self.dmax2, d2)
+            self.vmax2 = v2 if self.vmax2 is None else torch.maximum(self.vmax2, v2)
+            return None
+        self.disp = float(d2) ** 0.5
+        return self.disp
+
+    def update(self, positions: torch.Tensor, rebuild: Callable[[], None],
+               max_motion: float, diverged: Callable[[float | None], None],
+               stale: bool = False) -> None:
+        """Before a step at ``positions``: call ``rebuild()`` (which builds this list, by
+        :meth:`build` or :meth:`mark_built`) when the policy says so.
+
+        ``max_motion``: the largest per-step motion of a stable run; a larger one seen
+        at a sparse check, or a non-finite displacement, calls ``diverged(motion)``
+        (``None`` when not finite), which should raise. ``stale``: the caller's tables
+        are gone (rebuild now, as for a list never built).
+        """
+        if stale or not self.is_built_for(positions):
+            rebuild()
+            self.since_check = 0
+            self.next_check = self._safe_steps(0.0)
+            return
+        self.since_check += 1
+        if self.since_check < self.next_check:
+            return
+        self.since_check = 0
+        half = 0.5 * self.skin
+        if self.check_every == 1:
+            if self.displacement(positions) > half:
+                rebuild()
+            return
+        # sparse checks: every step since the last check must have kept within skin/2
+        worst = float(self.dmax2) ** 0.5 if self.dmax2 is not None else 0.0
+        speed = float(self.vmax2) ** 0.5 if self.vmax2 is not None else 0.0
+        self.dmax2 = self.vmax2 = None
+        disp = self.displacement(positions)
+        if not (speed <= max_motion and worst == worst and disp == disp):
+            diverged(speed if speed == speed else None)
+        if max(worst, disp) > half:
+            raise RuntimeError(
+                f"a particle moved {max(worst, disp):.3f} > skin/2 = {half} from the list "
+                f"positions between two checks (check_every = {self.check_every}): pairs may "
+                "have been missed; use a larger skin or a smaller check_every")
+        self.speed = speed
+        if disp + SPEED_MARGIN * speed > half:  # the next step might leave the skin
+            rebuild()
+            disp = 0.0
+        self.next_check = self._safe_steps(disp)
+
+    def _safe_steps(self, disp: float) -> int:
+        """Steps until the next check: at most ``check_every``, and few enough that at the
+        last seen speed (with margin) no particle leaves skin/2 before it."""
+        if self.check_every == 1:
+            return 1
+        if self.speed <= 0.0:
+            return 1 if self.n_builds <= 1 else self.check_every
+        room = (0.5 * self.skin - disp) / (SPEED_MARGIN * self.speed)
+        return max(1, min(self.check_every, int(room)))
 
     def bookkeeping(self) -> dict[str, int]:
         """What a checkpoint needs to rebuild the same table shape."""

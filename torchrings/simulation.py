@@ -7,24 +7,14 @@ from dataclasses import replace
 
 import torch
 
-from .forces import (
-    EAGER_BLOCK,
-    PairData,
-    StepPairs,
-    as_param_list,
-    coefficients,
-    step_constants,
-    step_pairs,
-)
+from .forces import PairData, as_param_list, coefficients, same_ring_range
 from .integrate import compiled_step, fused_step
-from .neighbors import VerletList
+from .kernels import EAGER_BLOCK, step_constants
+from .neighbors import SPEED_MARGIN, VerletList  # noqa: F401  (SPEED_MARGIN: was here)
 from .params import ModelParams
 from .state import RingState
-from .step_table import compiled_step_pairs
+from .step_table import StepPairs, compiled_step_pairs, step_pairs
 
-#: With ``check_every > 1``: factor on the last seen per-step displacement when planning
-#: the next check (the list must last until then).
-SPEED_MARGIN = 1.5
 #: Default Verlet skin (sigma units): a tradeoff of list width against rebuild rate.
 #: Measured (benchmarks/RESULTS.md, 10^4 rings, dense, Lambda = 10): the fastest particles
 #: move ~0.17 sigma a step, so at skin 0.4 the list is rebuilt every ~6 steps, at 1.0
@@ -82,8 +72,7 @@ class Simulation:
         self.state = state.clone()
         self.coeffs = coefficients(self.params_list, state.n_systems, state.device, state.dtype)
         self.nlist = VerletList(cutoff=self.params.cutoff, skin=float(skin),
-                                ring_size=self.params.n)
-        self.check_every = int(check_every)
+                                ring_size=self.params.n, check_every=int(check_every))
         seeds = ([int(seed) + b for b in range(state.n_systems)]
                  if isinstance(seed, int) else [int(s) for s in seed])
         if len(seeds) != state.n_systems:
@@ -98,14 +87,6 @@ class Simulation:
         self.step_pairs: StepPairs | None = None
         self._step_capacity: tuple[int, int, int] | None = None
         self._pairs: PairData | None = None
-        self._disp2: torch.Tensor | None = None
-        self._disp: float | None = None  # float(d2) ** 0.5, read each step (check_every 1)
-        self._disp_for: torch.Tensor | None = None
-        self._since_check = 0
-        self._dmax2: torch.Tensor | None = None  # interval maxima, check_every > 1
-        self._vmax2: torch.Tensor | None = None
-        self._speed = 0.0
-        self._next_check = 1
 
     def _ring_constants(self) -> None:
         """Per-ring tension row, speed and noise amplitude (from types and replicas)."""
@@ -113,6 +94,15 @@ class Simulation:
         self._lam_rows = self.coeffs.tension[sysr, typ - 1].contiguous()  # (R, 3)
         self._v0 = self.coeffs.v0[sysr].contiguous()
         self._noise_r = self.coeffs.noise[sysr].contiguous()
+
+    @property
+    def check_every(self) -> int:
+        """Steps between rebuild checks, at most (the Verlet list's policy)."""
+        return self.nlist.check_every
+
+    @check_every.setter
+    def check_every(self, value: int) -> None:
+        self.nlist.check_every = int(value)
 
     # ------------------------------------------------------------------ neighbours
     @property
@@ -128,14 +118,14 @@ class Simulation:
             self._pairs = self.step_pairs.pair_data()
         return self._pairs
 
-    def rebuild_neighbours(self, at: torch.Tensor | None = None) -> None:
+    def rebuild_neighbors(self, at: torch.Tensor | None = None) -> None:
         """Rebuild the Verlet list now (also done automatically when needed), from the
         current positions or from ``at`` (a checkpoint's list positions)."""
         s = self.state
         x = s.positions if at is None else at.to(s.device, s.dtype)
         nl = self.nlist
         self.step_pairs = self._pairs = None  # free the old tables before the build
-        same_ring = self.params.sigma + nl.skin
+        same_ring = same_ring_range(self.params) + nl.skin
         sp = None
         if self.compiled:  # two compiled passes; None when too dense for them
             sp = compiled_step_pairs(x, s.system, s.n_systems, s.types, nl.radius,
@@ -151,60 +141,11 @@ class Simulation:
         if not self.compiled:
             self.step_pairs.prepare_eager(self._block, self.coeffs.eps_adh, s.dtype)
         self._pairs = None
-        self._disp2 = self._disp = None
-        self._dmax2 = self._vmax2 = None
-
-    def _displacement(self) -> float:
-        x = self.state.positions
-        if self._disp is not None and self._disp_for is x:
-            return self._disp
-        if self._disp2 is not None and self._disp_for is x:
-            return float(self._disp2) ** 0.5
-        return float(self.nlist.max_displacement(x))
 
     def _maybe_rebuild(self) -> None:
-        if self.step_pairs is None or self.nlist.reference is None or \
-                self.nlist.reference.shape != self.state.positions.shape:
-            self.rebuild_neighbours()
-            self._since_check = 0
-            self._next_check = self._safe_steps(0.0)
-            return
-        self._since_check += 1
-        if self._since_check < self._next_check:
-            return
-        self._since_check = 0
-        half = 0.5 * self.nlist.skin
-        if self.check_every == 1:
-            if self._displacement() > half:
-                self.rebuild_neighbours()
-            return
-        # sparse checks: every step since the last check must have kept within skin/2
-        worst = float(self._dmax2) ** 0.5 if self._dmax2 is not None else 0.0
-        speed = float(self._vmax2) ** 0.5 if self._vmax2 is not None else 0.0
-        self._dmax2 = self._vmax2 = None
-        disp = self._displacement()
-        if not (speed <= self._max_motion and worst == worst and disp == disp):
-            self._diverged(speed if speed == speed else None)
-        if max(worst, disp) > half:
-            raise RuntimeError(
-                f"a particle moved {max(worst, disp):.3f} > skin/2 = {half} from the list "
-                f"positions between two checks (check_every = {self.check_every}): pairs may "
-                "have been missed; use a larger skin or a smaller check_every")
-        self._speed = speed
-        if disp + SPEED_MARGIN * speed > half:  # the next step might leave the skin
-            self.rebuild_neighbours()
-            disp = 0.0
-        self._next_check = self._safe_steps(disp)
-
-    def _safe_steps(self, disp: float) -> int:
-        """Steps until the next check: at most ``check_every``, and few enough that at the
-        last seen speed (with margin) no particle leaves skin/2 before it."""
-        if self.check_every == 1:
-            return 1
-        if self._speed <= 0.0:
-            return 1 if self.nlist.n_builds <= 1 else self.check_every
-        room = (0.5 * self.nlist.skin - disp) / (SPEED_MARGIN * self._speed)
-        return max(1, min(self.check_every, int(room)))
+        """The Verlet list's rebuild policy (:meth:`VerletList.update`), before a step."""
+        self.nlist.update(self.state.positions, self.rebuild_neighbors, self._max_motion,
+                          self._diverged, stale=self.step_pairs is None)
 
     # ------------------------------------------------------------------ stepping
     def _noise(self) -> torch.Tensor:
@@ -225,20 +166,15 @@ class Simulation:
         self._maybe_rebuild()
         s = self.state
         sp = self.step_pairs.tensors() if self.compiled else self.step_pairs
-        x, theta, d2 = self._step_fn(s.positions, s.theta, self._noise(), self.nlist.reference,
+        nl = self.nlist
+        x, theta, d2 = self._step_fn(s.positions, s.theta, self._noise(), nl.reference,
                                      sp, self._lam_rows, self._v0, self._noise_r, self._k)
-        self._disp2, self._disp_for = d2, x
-        if self.check_every > 1:  # device-side maxima over the interval: no sync here
-            dx = x - s.positions
-            v2 = (dx * dx).sum(-1).max()
-            self._dmax2 = d2 if self._dmax2 is None else torch.maximum(self._dmax2, d2)
-            self._vmax2 = v2 if self._vmax2 is None else torch.maximum(self._vmax2, v2)
+        # check_every 1: the rebuild check reads d2 anyway (one sync per step); else
+        # device-side maxima over the interval, no sync here
+        disp = nl.record(s.positions, x, d2)
         self.state = replace(s, positions=x, theta=theta, step=s.step + 1)
-        self._disp = None
-        if self.check_every == 1:  # the rebuild check reads d2 anyway: one sync per step
-            self._disp = float(d2) ** 0.5
-            if not self._disp <= 0.5 * self.nlist.skin + self._max_motion:
-                self._diverged(self._disp - 0.5 * self.nlist.skin)
+        if disp is not None and not disp <= 0.5 * nl.skin + self._max_motion:
+            self._diverged(disp - 0.5 * nl.skin)
 
     @property
     def _max_motion(self) -> float:
@@ -265,8 +201,8 @@ class Simulation:
         s = self.state
         if not bool(torch.isfinite(s.positions).all() & torch.isfinite(s.theta).all()):
             self._diverged(None)
-        if self.check_every > 1 and self._vmax2 is not None:
-            v = float(self._vmax2) ** 0.5
+        if self.check_every > 1 and self.nlist.vmax2 is not None:
+            v = float(self.nlist.vmax2) ** 0.5
             if not v <= self._max_motion:
                 self._diverged(v)
 
@@ -298,9 +234,9 @@ class Simulation:
         """
         nl = self.nlist
         x = self.state.positions
-        disp = self._disp if self._disp is not None and self._disp_for is x else None
-        if disp is None and self._disp2 is not None and self._disp_for is x:
-            disp = float(self._disp2) ** 0.5
+        disp = nl.disp if nl.disp is not None and nl.disp_for is x else None
+        if disp is None and nl.disp2 is not None and nl.disp_for is x:
+            disp = float(nl.disp2) ** 0.5
         listed = self.step_pairs is not None and nl.reference is not None
         return {
             "state": self.state.state_dict(),
@@ -312,11 +248,10 @@ class Simulation:
                            **nl.bookkeeping()},
             "list_positions": nl.reference.detach().cpu().clone() if listed else None,
             "displacement": disp,  # informative: load_state_dict recomputes it
-            "interval_max": [None if v is None else float(v)
-                             for v in (self._dmax2, self._vmax2)],
-            "since_check": self._since_check,
-            "next_check": self._next_check,
-            "speed": self._speed,
+            "interval_max": [None if v is None else float(v) for v in (nl.dmax2, nl.vmax2)],
+            "since_check": nl.since_check,
+            "next_check": nl.next_check,
+            "speed": nl.speed,
         }
 
     def load_state_dict(self, d: dict[str, object]) -> None:
@@ -335,27 +270,28 @@ class Simulation:
             g.set_state(gs)
         self.seeds = list(d["seeds"])
         nb = d["neighbours"]
-        self.nlist.skin = float(nb["skin"])
-        self.nlist.capacity = int(nb["capacity"])
-        self.check_every = int(nb["check_every"])
-        self._since_check = int(d["since_check"])
-        self._next_check = int(d.get("next_check", 1))
-        self._speed = float(d.get("speed", 0.0))
+        nl = self.nlist
+        nl.skin = float(nb["skin"])
+        nl.capacity = int(nb["capacity"])
+        nl.check_every = int(nb["check_every"])
+        nl.since_check = int(d["since_check"])
+        nl.next_check = int(d.get("next_check", 1))
+        nl.speed = float(d.get("speed", 0.0))
         cap = nb.get("step_capacity")
         self._step_capacity = tuple(int(v) for v in cap) if cap is not None else None
         listed = d.get("list_positions", "legacy")
         if isinstance(listed, str):  # legacy: the save rebuilt the list at these positions
-            self.rebuild_neighbours()
+            self.rebuild_neighbors()
         elif listed is not None:
-            self.rebuild_neighbours(at=listed)
+            self.rebuild_neighbors(at=listed)
             # the displacement from the list positions, as the step computes it (so it
             # equals the saved one bit for bit, and is right for an edited state too)
             x = self.state.positions
-            dx = x - self.nlist.reference
-            self._disp2, self._disp_for = (dx * dx).sum(-1).max(), x
+            dx = x - nl.reference
+            nl.disp2, nl.disp_for = (dx * dx).sum(-1).max(), x
             dev, dt = self.state.device, self.state.dtype
             dmax, vmax = d.get("interval_max", [None, None])
-            self._dmax2 = None if dmax is None else torch.tensor(dmax, device=dev, dtype=dt)
-            self._vmax2 = None if vmax is None else torch.tensor(vmax, device=dev, dtype=dt)
-        self.nlist.n_builds = int(nb["n_builds"])
-        self.nlist.n_grows = int(nb["n_grows"])
+            nl.dmax2 = None if dmax is None else torch.tensor(dmax, device=dev, dtype=dt)
+            nl.vmax2 = None if vmax is None else torch.tensor(vmax, device=dev, dtype=dt)
+        nl.n_builds = int(nb["n_builds"])
+        nl.n_grows = int(nb["n_grows"])

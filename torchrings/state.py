@@ -10,7 +10,7 @@ Every replica has its own arena centred at the origin; replicas never interact.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -39,6 +39,26 @@ class RingState:
     system: torch.Tensor
     step: int = 0
     n_systems: int = 1
+
+    def __post_init__(self) -> None:
+        """Check the layout (shapes only: no host sync, no copy)."""
+        pos = self.positions
+        if pos.dim() != 3 or pos.shape[-1] != 2:
+            raise ValueError(f"RingState.positions has shape {tuple(pos.shape)}: expected "
+                             "(rings, particles per ring, 2)")
+        R = pos.shape[0]
+        for name in RING_FIELDS:
+            shape = tuple(getattr(self, name).shape)
+            if shape != (R,):
+                raise ValueError(f"RingState.{name} has shape {shape}: expected ({R},), one "
+                                 "per ring of positions")
+        if self.n_systems < 1 or R % self.n_systems:
+            raise ValueError(f"RingState.n_systems = {self.n_systems} does not divide the "
+                             f"{R} rings")
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The tensor fields by name (``positions``, then the per-ring ones)."""
+        return {name: getattr(self, name) for name in TENSOR_FIELDS}
 
     # -------------------------------------------------------------- shape info
     @property
@@ -74,38 +94,38 @@ class RingState:
            dtype: torch.dtype | str | None = None) -> RingState:
         """A copy on another device and/or floating dtype."""
         dt = default_dtype(dtype) if dtype is not None else self.dtype
-        return replace(
-            self,
-            positions=self.positions.to(device=device, dtype=dt),
-            theta=self.theta.to(device=device, dtype=dt),
-            types=self.types.to(device=device),
-            system=self.system.to(device=device),
-        )
+        return replace(self, **{
+            name: v.to(device=device, dtype=dt) if name in FLOAT_FIELDS else v.to(device=device)
+            for name, v in self.tensors().items()})
 
     def clone(self) -> RingState:
-        return replace(self, positions=self.positions.clone(), theta=self.theta.clone(),
-                       types=self.types.clone(), system=self.system.clone())
+        return replace(self, **{name: v.clone() for name, v in self.tensors().items()})
 
     def replica(self, b: int) -> RingState:
         """Replica ``b`` as a single-system state (a copy)."""
         if not 0 <= b < self.n_systems:
             raise ValueError(f"replica index {b} outside 0..{self.n_systems - 1}")
         sl = slice(b * self.rings_per_system, (b + 1) * self.rings_per_system)
-        return RingState(self.positions[sl].clone(), self.theta[sl].clone(),
-                         self.types[sl].clone(), torch.zeros_like(self.system[sl]),
-                         step=self.step, n_systems=1)
+        parts = {name: v[sl].clone() for name, v in self.tensors().items()}
+        parts["system"] = torch.zeros_like(self.system[sl])
+        return replace(self, **parts, n_systems=1)
 
     # -------------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, object]:
         """Tensors and counters, loadable with ``torch.load(weights_only=True)``."""
-        return {"positions": self.positions, "theta": self.theta, "types": self.types,
-                "system": self.system, "step": int(self.step),
-                "n_systems": int(self.n_systems)}
+        return {**self.tensors(), "step": int(self.step), "n_systems": int(self.n_systems)}
 
     @classmethod
     def from_state_dict(cls, d: dict[str, object]) -> RingState:
-        return cls(positions=d["positions"], theta=d["theta"], types=d["types"],
-                   system=d["system"], step=int(d["step"]), n_systems=int(d["n_systems"]))
+        return cls(**{name: d[name] for name in TENSOR_FIELDS}, step=int(d["step"]),
+                   n_systems=int(d["n_systems"]))
+
+
+#: The fields of :class:`RingState` that are tensors, positions first; ``RING_FIELDS``
+#: hold one value per ring, ``FLOAT_FIELDS`` follow the state's dtype.
+TENSOR_FIELDS = tuple(f.name for f in fields(RingState) if f.type == "torch.Tensor")
+RING_FIELDS = TENSOR_FIELDS[1:]
+FLOAT_FIELDS = ("positions", "theta")
 
 
 def stack_replicas(states: list[RingState]) -> RingState:
@@ -118,11 +138,9 @@ def stack_replicas(states: list[RingState]) -> RingState:
     steps = {s.step for s in states}
     if len(steps) != 1:
         raise ValueError(f"replicas must be at the same step, got {sorted(steps)}")
-    system = torch.cat([torch.full_like(s.system, b) for b, s in enumerate(states)])
-    return RingState(torch.cat([s.positions for s in states]),
-                     torch.cat([s.theta for s in states]),
-                     torch.cat([s.types for s in states]), system,
-                     step=states[0].step, n_systems=len(states))
+    parts = {name: torch.cat([getattr(s, name) for s in states]) for name in TENSOR_FIELDS}
+    parts["system"] = torch.cat([torch.full_like(s.system, b) for b, s in enumerate(states)])
+    return RingState(**parts, step=states[0].step, n_systems=len(states))
 
 
 # ------------------------------------------------------------------ initial states

@@ -1,7 +1,14 @@
-"""The step's neighbour table, built by two compiled passes (the compiled step's rebuild).
+"""The step's neighbour table: :class:`StepPairs`, its eager build (:func:`step_pairs`)
+and its build by two compiled passes (:func:`compiled_step_pairs`, the compiled step's
+rebuild).
 
-:func:`torchrings.neighbors.neighbour_pairs` followed by
-:func:`torchrings.forces.step_pairs` builds the step table with about fifty eager passes
+:class:`StepPairs` is the narrow, transposed table the step's kernels
+(:mod:`torchrings.kernels`) read; :func:`step_pairs` derives it from a Verlet list's
+compact pairs (:func:`torchrings.neighbors.neighbor_pairs`), and
+:func:`choose_capacity` picks its shapes.
+
+:func:`torchrings.neighbors.neighbor_pairs` followed by :func:`step_pairs` builds the step
+table with about fifty eager passes
 over the candidates and the pairs (compactions, gathers, scatters). Here the same table
 (bit for bit: same pairs, same slot order, same capacities) comes from two fused loops that
 ``torch.compile`` turns into one C++ (or Triton) kernel each, with static shapes:
@@ -15,9 +22,9 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
    run) and keeps a candidate when it is within the list radius, not the point itself,
    not a bonded neighbour, and (same ring only) within ``sigma + skin``; the keep flags of
    each run are packed as the bits of an integer word. The per-particle counts choose the
-   capacities ``(K0, K1, Q)`` (:func:`torchrings.forces.choose_capacity`) on the host.
+   capacities ``(K0, K1, Q)`` (:func:`choose_capacity`) on the host.
 3. :func:`_fill_pass` finds each point's ``k``-th set bit in run order (the order in
-   which :func:`neighbour_pairs` lists the pairs) and writes its packed slot into row
+   which :func:`neighbor_pairs` lists the pairs) and writes its packed slot into row
    ``k``: a gather-only loop over ``(K0, P)`` for the main part and over ``(K1, Q)`` for
    the overflow columns; no scatter, no compaction.
 
@@ -32,10 +39,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 
-from .forces import INDEX_BITS, StepPairs, choose_capacity, overflow_columns
+from . import compile_options
+from .forces import PairData
 from .neighbors import (
     CELLS_PER_CUTOFF,
     cell_runs,
@@ -45,6 +54,183 @@ from .neighbors import (
     stencil_runs,
 )
 
+# ---------------------------------------------------------------------- the table
+#: Codes of a slot of :class:`StepPairs`: sentinel or same ring, other ring of type 2 / 1.
+CODE_SAME, CODE_TYPE2, CODE_TYPE1 = 0, 1, 2
+
+
+#: Bits of a packed slot of :class:`StepPairs` below the code (index < 2**29).
+INDEX_BITS = 29
+INDEX_MASK = (1 << INDEX_BITS) - 1
+
+
+def unpack_slots(pk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(index, other, type1)`` of packed :class:`StepPairs` slots: the neighbour index
+    (the sentinel ``P`` for an unused slot), whether it is another ring's particle, and
+    whether that ring is of type 1."""
+    code = pk >> INDEX_BITS
+    return pk & INDEX_MASK, code > 0, code == CODE_TYPE1
+
+
+@dataclass
+class StepPairs:
+    """The neighbour table of the step: narrow, transposed, split into main and overflow.
+
+    Derived from the Verlet list at every build. Same-ring pairs farther apart than
+    ``sigma + skin`` are dropped (only the core term, ``r <= sigma``, acts within a ring),
+    and each particle's first ``K0`` neighbours sit in ``main[:, p]`` (a ``(K0, P)``
+    table, column = particle, so that the step vectorises over particles); the few
+    particles with more have their remaining neighbours in one column of ``ov``
+    (``(K1, Q)``), added back through the gather ``ov_slot``. Every force is still a sum
+    over one particle's own slots: gather only, deterministic. A slot packs the
+    neighbour index and its code (:data:`CODE_SAME`, :data:`CODE_TYPE2`,
+    :data:`CODE_TYPE1`) as ``index | code << INDEX_BITS`` in an int32; unused slots hold
+    the sentinel ``P`` (code 0). Shapes are capacities that only grow.
+
+    Attributes:
+        main: ``(K0, P)`` packed slots.
+        ov: ``(K1, Q)`` packed slots of the overflow columns.
+        ov_rows: ``(Q,)`` int64 particle of each overflow column (``P`` = unused).
+        ov_slot: ``(P,)`` int64 overflow column of each particle (``Q`` = none).
+        capacity: ``(K0, K1, Q)``.
+        blocks: the eager step's per-block arrays (:meth:`prepare_eager`), or None.
+    """
+
+    main: torch.Tensor
+    ov: torch.Tensor
+    ov_rows: torch.Tensor
+    ov_slot: torch.Tensor
+    capacity: tuple[int, int, int]
+    blocks: list | None = None
+
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        return (self.main, self.ov, self.ov_rows, self.ov_slot)
+
+    def pair_data(self) -> PairData:
+        """The same pairs as a padded ``(P, K0 + K1)`` :class:`PairData` (gathers only).
+
+        It holds every pair a force or energy term of MODEL.md can see (other-ring pairs
+        within the list radius, same-ring non-bonded pairs within ``sigma + skin``), so
+        :func:`forces` and :func:`energy_terms` on it equal their values on the full
+        Verlet list, at a fraction of the cost of searching that list.
+        """
+        P = self.main.shape[1]
+        K1 = self.ov.shape[0]
+        none = self.ov.new_full((K1, 1), P)
+        extra = torch.cat([self.ov, none], 1).index_select(1, self.ov_slot)  # (K1, P)
+        idx, other, type1 = unpack_slots(torch.cat([self.main, extra], 0).T.contiguous())
+        return PairData(table=idx.to(torch.int64), other=other, nbr_type1=type1)
+
+    def prepare_eager(self, block: int, eps_adh: float, dtype: torch.dtype) -> StepPairs:
+        """Per-block contiguous arrays for the eager step: ``(start, stop, idx, adh, other,
+        type1)`` with the slot flags as floats (``adh = eps_adh`` on other-ring slots);
+        the overflow columns are the last block (``start = None``)."""
+        P = self.main.shape[1]
+        out = []
+
+        def pack(pk, a, b):
+            idx, other, type1 = unpack_slots(pk)
+            other = other.to(dtype)
+            return (a, b, idx.reshape(-1).contiguous(), other * eps_adh, other,
+                    type1.to(dtype))
+
+        for a in range(0, P, block):
+            b = min(a + block, P)
+            out.append(pack(self.main[:, a:b], a, b))
+        out.append(pack(self.ov, None, None))
+        self.blocks = out
+        return self
+
+
+def _round_up(v: int, m: int) -> int:
+    return -(-int(v) // m) * m
+
+
+def choose_capacity(counts: torch.Tensor, old: tuple[int, int, int] | None,
+                    growth: float = 1.5, adapt: bool = True) -> tuple[int, int, int]:
+    """``(K0, K1, Q)`` for per-particle neighbour ``counts``.
+
+    ``K0`` minimises the slots ``K0 P + K1 Q`` of the present counts; it is kept while
+    it stays within 30% of the best (and then only grows), and between changes of
+    ``K0``, ``K1`` and ``Q`` only grow, with headroom: the shapes change a bounded
+    number of times.
+    """
+    P = counts.shape[0]
+    hist = torch.bincount(counts, minlength=1).tolist()
+    kmax = len(hist) - 1
+    above = [0] * (kmax + 2)  # above[k]: particles with more than k neighbours
+    for k in range(kmax - 1, -1, -1):
+        above[k] = above[k + 1] + hist[k + 1]
+
+    def cost(k0: int) -> float:
+        q = above[k0] if k0 <= kmax else 0
+        return k0 * P + growth * growth * max(kmax - k0, 1) * max(q, 16)
+
+    best = min(range(1, max(kmax, 1) + 1), key=cost)
+    if old is None or (adapt and best > old[0] and cost(old[0]) > 1.3 * cost(best)):
+        K0, K1, Q = best, 0, 0
+    else:
+        K0, K1, Q = old
+    need_k1 = max(kmax - K0, 1)
+    need_q = above[K0] if K0 <= kmax else 0
+    if need_k1 > K1:
+        K1 = max(need_k1, int(math.ceil(need_k1 * growth)))
+    if need_q > Q:
+        Q = _round_up(max(need_q, math.ceil(need_q * growth)), 16)
+    return K0, K1, max(Q, 16)
+
+
+def overflow_columns(counts: torch.Tensor, K0: int, Q: int
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ov_rows, ov_slot)`` of :class:`StepPairs`: the particles with more than ``K0``
+    neighbours in ascending order, padded with the sentinel ``P`` to ``Q`` columns, and
+    each particle's column (``Q`` = none)."""
+    P = counts.shape[0]
+    ov_rows = (counts > K0).nonzero().squeeze(1)
+    q = ov_rows.shape[0]
+    ov_slot = torch.full((P,), Q, dtype=torch.int64, device=counts.device)
+    ov_slot[ov_rows] = torch.arange(q, device=counts.device)
+    return torch.cat([ov_rows, ov_rows.new_full((Q - q,), P)]), ov_slot
+
+
+def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.Tensor,
+               P: int, n: int, types: torch.Tensor, same_ring_radius: float,
+               capacity: tuple[int, int, int] | None, adapt: bool = True) -> StepPairs:
+    """Build :class:`StepPairs` from a Verlet list's compact pairs (see
+    :func:`torchrings.neighbors.neighbor_pairs`) of rings of ``n`` particles, with at
+    least ``capacity`` (see :func:`choose_capacity`; ``adapt=False`` keeps its K0)."""
+    device = i.device
+    rings = ring_of(P, n, device)
+    ring_j = rings.index_select(0, j)
+    other = rings.index_select(0, i) != ring_j
+    keep = (other | (d2 <= same_ring_radius * same_ring_radius)).nonzero().squeeze(1)
+    i, j, group = i.index_select(0, keep), j.index_select(0, keep), group.index_select(0, keep)
+    other, ring_j = other.index_select(0, keep), ring_j.index_select(0, keep)
+    type1 = (types == 1).index_select(0, ring_j)
+    code = other.to(torch.int32) + (other & type1).to(torch.int32)  # CODE_* values
+    per = torch.bincount(group, minlength=P)
+    rank = torch.arange(group.shape[0], device=device) - (
+        torch.cumsum(per, 0) - per).index_select(0, group)
+    counts = torch.bincount(i, minlength=P)
+    K0, K1, Q = choose_capacity(counts, capacity, adapt=adapt)
+    if P >= 1 << INDEX_BITS:
+        raise ValueError(f"{P} particles: the step table packs indices below 2**{INDEX_BITS}")
+    packed = j.to(torch.int32) | (code.to(torch.int32) << INDEX_BITS)
+    main_t = torch.full((K0, P), P, dtype=torch.int32, device=device)
+    sel = (rank < K0).nonzero().squeeze(1)
+    flat = rank.index_select(0, sel) * P + i.index_select(0, sel)
+    main_t.view(-1).index_put_((flat,), packed.index_select(0, sel))
+    ov_rows, ov_slot = overflow_columns(counts, K0, Q)
+    ov_t = torch.full((K1, Q), P, dtype=torch.int32, device=device)
+    extra = (rank >= K0).nonzero().squeeze(1)
+    if extra.numel():
+        flat = (rank.index_select(0, extra) - K0) * Q + ov_slot.index_select(
+            0, i.index_select(0, extra))
+        ov_t.view(-1).index_put_((flat,), packed.index_select(0, extra))
+    return StepPairs(main_t, ov_t, ov_rows, ov_slot, (K0, K1, Q))
+
+
+# ---------------------------------------------------------------------- the compiled build
 #: Bits of one int64 word that hold keep flags (the sign bit and one more stay clear).
 WORD_BITS = 62
 #: Stencil rows (``2 * CELLS_PER_CUTOFF + 1``).
@@ -156,17 +342,9 @@ def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: in
     return torch.where(found, j | (code << INDEX_BITS), P)
 
 
-_COMPILED: dict[str, Callable] = {}
-
-
 def _compiled(name: str, fn: Callable) -> Callable:
     """One ``torch.compile`` per pass and process (shared by every simulation)."""
-    if name not in _COMPILED:
-        from .integrate import compile_options, raise_recompile_limit
-
-        raise_recompile_limit()
-        _COMPILED[name] = torch.compile(fn, dynamic=False, options=compile_options())
-    return _COMPILED[name]
+    return compile_options.compiled(name, fn)
 
 
 def _compiled_runs(sorted_cell: torch.Tensor, shape: torch.Tensor, starts: torch.Tensor,
@@ -194,7 +372,7 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
                         capacity: tuple[int, int, int] | None, margin: float
                         ) -> StepPairs | None:
     """:class:`StepPairs` of ``(R, n, 2)`` positions, equal to
-    ``step_pairs(*neighbour_pairs(...))`` (replicas placed ``margin`` apart), or None when
+    ``step_pairs(*neighbor_pairs(...))`` (replicas placed ``margin`` apart), or None when
     the packing is too dense for one word per run (the caller then builds eagerly)."""
     R, n, _ = positions.shape
     P = R * n

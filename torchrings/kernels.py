@@ -1,0 +1,214 @@
+"""The step's fused kernels: the total force of MODEL.md on the step table, hand-written.
+
+The readable reference is the registry of :mod:`torchrings.forces` (one record per
+term); these kernels compute the same sum in one pass over the narrow step table
+(:class:`~torchrings.step_table.StepPairs`), for speed, and are tested equal to
+:func:`torchrings.forces.forces` (``tests/test_performance.py``). A new term is added to
+both (``docs/adding_a_term.md``).
+
+- :func:`pair_block`: the pair loop of the compiled step (all particles at once);
+- :func:`_eager_pairs`: the same loop for the eager step (blocks of particles, in place);
+- :func:`step_force_planes`: pair loop, tension, wall, bonds and area; called by
+  :func:`torchrings.integrate.fused_step`.
+
+Their numerical constants are :class:`StepConstants` (:func:`step_constants`), a named
+tuple of Python floats: ``torch.compile`` specializes on them as it did on a plain tuple.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+
+from .forces import SENTINEL_COORD, Coefficients
+from .step_table import StepPairs, unpack_slots
+
+#: Columns (particles) per block of the eager step: its temporaries stay in cache.
+EAGER_BLOCK = 1 << 13
+
+
+#: Each constant of the step with its value from the :class:`Coefficients`: one line per
+#: constant (the kernels read them by name, ``k.inv_sigma``).
+STEP_CONSTANTS: dict[str, Callable[[Coefficients], float]] = {
+    "eps_P_l0": lambda c: c.eps_P / c.l0,  # perimeter
+    "inv_l0": lambda c: 1.0 / c.l0,
+    "eps_A_A0": lambda c: c.eps_A / c.A0,  # area
+    "inv_A0": lambda c: 1.0 / c.A0,
+    "eps_c": lambda c: c.eps_c,  # core
+    "eps_adh": lambda c: c.eps_adh,  # adhesion
+    "inv_sigma": lambda c: 1.0 / c.sigma,
+    "sigma2": lambda c: c.sigma * c.sigma,  # core range^2
+    "l_adh2": lambda c: c.l_adh * c.l_adh,  # adhesion range^2
+    "l_Lambda2": lambda c: c.l_Lambda * c.l_Lambda,  # tension contact range^2
+    "R0": lambda c: c.R0,  # arena radius
+    "wall_band": lambda c: 0.5 * c.sigma,  # the wall is a tension contact within it of R0
+    "wall_stiffness": lambda c: c.F_w / (c.R0 if c.literal_wall else c.sigma),
+    "dt": lambda c: c.dt,
+    "mu": lambda c: c.mu,
+}
+
+#: The scalar constants of the step, a named tuple of Python floats (hashable, so
+#: ``torch.compile`` specializes on them and a simulation compiles once per shape).
+StepConstants = NamedTuple("StepConstants", [(name, float) for name in STEP_CONSTANTS])
+
+
+def step_constants(c: Coefficients) -> StepConstants:
+    """:class:`StepConstants` of ``c``."""
+    return StepConstants(*(value(c) for value in STEP_CONSTANTS.values()))
+
+
+def _take(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return src.index_select(0, idx.reshape(-1)).view(idx.shape)
+
+
+def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.Tensor,
+               pk: torch.Tensor, k: StepConstants
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Core + adhesion force and tension contact counts of the columns of one block.
+
+    ``xs, ys``: ``(P+1,)`` coordinates with the sentinel last; ``px, py``: ``(m,)`` the
+    columns' own coordinates; ``pk``: ``(K, m)`` packed slots (see :class:`StepPairs`).
+    Returns ``(fx, fy, n1, n_all)``, each ``(m,)``: ``sum coef (x_k - x_i)`` (the pair
+    force is ``-fx / sigma``) and the numbers of type-1 and of all other-ring particles
+    within ``l_Lambda``.
+    """
+    eps_c, eps_adh, inv_s, s2, la2, lL2 = (k.eps_c, k.eps_adh, k.inv_sigma, k.sigma2,
+                                           k.l_adh2, k.l_Lambda2)
+    idx, other, type1 = unpack_slots(pk)
+    gx = _take(xs, idx) - px  # x_k - x_i
+    gy = _take(ys, idx) - py
+    r2 = gx * gx + gy * gy
+    w = torch.where(r2 <= s2, eps_c, (other & (r2 <= la2)).to(xs.dtype) * eps_adh)
+    coef = w * (torch.rsqrt(r2.clamp(min=1e-30)) - inv_s)
+    fx = (coef * gx).sum(0)
+    fy = (coef * gy).sum(0)
+    cont = (other & (r2 <= lL2)).to(xs.dtype)
+    n_all = cont.sum(0)
+    n1 = torch.where(type1, cont, 0.0).sum(0)
+    return fx, fy, n1, n_all
+
+
+def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: StepConstants
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`pair_block` over the eager blocks of ``sp``, with fewer, in-place ops."""
+    eps_c, inv_s, s2, la2, lL2 = k.eps_c, k.inv_sigma, k.sigma2, k.l_adh2, k.l_Lambda2
+    xy = torch.stack([xs, ys])  # (2, P+1)
+    res = []
+    for a, b, idx, adh, other, type1 in sp.blocks:
+        if a is None:
+            own = xy.index_select(1, sp.ov_rows)
+            m = own.shape[1]
+        else:
+            own = xy[:, a:b]
+            m = b - a
+        kk = idx.shape[0] // m
+        g = xy.index_select(1, idx).view(2, kk, m).sub_(own[:, None, :])  # x_k - x_i
+        r2 = g[0] * g[0]
+        r2.addcmul_(g[1], g[1])
+        near = r2 <= la2
+        w = adh.view(kk, m).mul(near).masked_fill_(r2 <= s2, eps_c)  # eps of each slot
+        contact = near if lL2 == la2 else (r2 <= lL2)
+        coef = r2.clamp_(min=1e-30).rsqrt_().sub_(inv_s).mul_(w)
+        f = g.mul_(coef).sum(1)  # (2, m)
+        res.append((f, other.view(kk, m).mul(contact).sum(0),
+                    type1.view(kk, m).mul(contact).sum(0)))
+    ov = res.pop()
+    f = torch.cat([r[0] for r in res], dim=1) if len(res) > 1 else res[0][0]
+    na = torch.cat([r[1] for r in res]) if len(res) > 1 else res[0][1]
+    n1 = torch.cat([r[2] for r in res]) if len(res) > 1 else res[0][2]
+    zero = f.new_zeros(2, 1)
+    f = f + torch.cat([ov[0], zero], dim=1).index_select(1, sp.ov_slot)
+    z1 = na.new_zeros(1)
+    na = na + torch.cat([ov[1], z1]).index_select(0, sp.ov_slot)
+    n1 = n1 + torch.cat([ov[2], z1]).index_select(0, sp.ov_slot)
+    return f[0], f[1], n1, na
+
+
+def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
+                      lam_rows: torch.Tensor, k: StepConstants
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Total force of MODEL.md on positions ``x`` ``(R, n, 2)`` (the step's hot path), as
+    planes ``(x, y, F_x, F_y)``, each ``(R, n)`` (see :func:`step_force`).
+
+    ``sp`` is :meth:`StepPairs.tensors` (all particles at once: the form for
+    ``torch.compile``) or a :class:`StepPairs` prepared with
+    :meth:`StepPairs.prepare_eager` (blocks of particles, so that the temporaries stay
+    in cache). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
+    Lambda_{aM}`` of each ring.
+
+    The coordinates are copied once into contiguous planes laid out as
+    ``[n pad | P particles | sentinel | n pad]``: the pair gathers read them from the
+    particles on (the sentinel at index ``P``), and a ring neighbour ``i -/+ 1`` is an
+    affine shift of the same plane (``i + n - 1`` or ``i - n + 1`` at the ring's ends,
+    chosen by a mask) rather than a ``torch.roll``, so that the compiled per-ring loop
+    vectorizes. The pads are never selected.
+    """
+    R, n, _ = x.shape
+    P = R * n
+    pad = x.new_zeros(n)
+    sentinel = x.new_full((1,), SENTINEL_COORD)
+    xb = torch.cat([pad, x[..., 0].reshape(-1), sentinel, pad])
+    yb = torch.cat([pad, x[..., 1].reshape(-1), sentinel, pad])
+    xs, ys = xb[n:], yb[n:]  # (P + 1 + n,): particle i at i, the sentinel at P
+    if isinstance(sp, StepPairs):  # eager: blocks of particles, then the overflow columns
+        fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
+    else:  # all at once (the form for torch.compile)
+        main, ov, ov_rows, ov_slot = sp
+        fx, fy, n1, na = pair_block(xs, ys, xs[:P], ys[:P], main, k)
+        ox, oy, o1, oa = pair_block(xs, ys, _take(xs, ov_rows), _take(ys, ov_rows), ov, k)
+        zero = ox.new_zeros(1)
+        fx = fx + _take(torch.cat([ox, zero]), ov_slot)
+        fy = fy + _take(torch.cat([oy, zero]), ov_slot)
+        n1 = n1 + _take(torch.cat([o1, zero]), ov_slot)
+        na = na + _take(torch.cat([oa, zero]), ov_slot)
+    fx, fy, n1, na = fx.view(R, n), fy.view(R, n), n1.view(R, n), na.view(R, n)
+
+    def shifted(plane: torch.Tensor, offset: int) -> torch.Tensor:  # plane[i + offset]
+        return plane[n + offset:n + offset + P].view(R, n)
+
+    pos = torch.arange(n, device=x.device)
+    first, last = (pos == 0)[None, :], (pos == n - 1)[None, :]
+    xx, yy = shifted(xb, 0), shifted(yb, 0)
+    xp = torch.where(first, shifted(xb, n - 1), shifted(xb, -1))  # particle i - 1
+    yp = torch.where(first, shifted(yb, n - 1), shifted(yb, -1))
+    xn = torch.where(last, shifted(xb, 1 - n), shifted(xb, 1))  # particle i + 1
+    yn = torch.where(last, shifted(yb, 1 - n), shifted(yb, 1))
+    fpx = -k.inv_sigma * fx  # F_i = sum (eps/sigma)(1/r - 1/sigma)(x_i - x_k)
+    fpy = -k.inv_sigma * fy
+    # wall and the contact-averaged tension
+    rn = torch.sqrt(xx * xx + yy * yy)
+    wall = (k.R0 - rn <= k.wall_band).to(x.dtype)
+    total = n1 * lam_rows[:, 0:1] + (na - n1) * lam_rows[:, 1:2] + wall * lam_rows[:, 2:3]
+    count = na + wall
+    lam = torch.where(count > 0, total / count.clamp(min=1.0), 0.0)
+    wf = -k.wall_stiffness * torch.clamp(rn - k.R0, min=0.0) / rn.clamp(min=1e-30)
+    # bonds: perimeter + tension, F_i = (a_{i+1} + L_i) u_{i+1} - (a_i + L_i) u_i, with
+    # bond i from particle i - 1 to i
+    bx = xx - xp
+    by = yy - yp
+    length = torch.sqrt(bx * bx + by * by)
+    ux = bx / length
+    uy = by / length
+    bxn = xn - xx
+    byn = yn - yy
+    length_n = torch.sqrt(bxn * bxn + byn * byn)
+    uxn = bxn / length_n
+    uyn = byn / length_n
+    cn = k.eps_P_l0 * (length_n * k.inv_l0 - 1.0) + lam
+    cs = k.eps_P_l0 * (length * k.inv_l0 - 1.0) + lam
+    # area: F = -(eps_A/A0)(A/A0 - 1) grad A
+    area = 0.5 * (xx * yn - xn * yy).sum(1, keepdim=True)
+    ga = (-0.5 * k.eps_A_A0) * (area * k.inv_A0 - 1.0)
+    fx_all = fpx + cn * uxn - cs * ux + ga * (yn - yp) + wf * xx
+    fy_all = fpy + cn * uyn - cs * uy + ga * (xp - xn) + wf * yy
+    return xx, yy, fx_all, fy_all
+
+
+def step_force(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
+               lam_rows: torch.Tensor, k: StepConstants) -> torch.Tensor:
+    """Total force ``(R, n, 2)`` of MODEL.md on positions ``x`` (:func:`step_force_planes`
+    stacked)."""
+    _, _, fx, fy = step_force_planes(x, sp, lam_rows, k)
+    return torch.stack([fx, fy], dim=-1)
