@@ -172,8 +172,11 @@ class ModelParams:
 
     @property
     def cutoff(self) -> float:
-        """Largest interaction range of the pair terms."""
-        return max(self.sigma, self.l_adh, self.l_Lambda)
+        """Largest interaction range of the pair terms (``max(sigma, l_adh, l_Lambda)``),
+        read from the terms' registry (:func:`torchrings.forces.interaction_range`)."""
+        from .forces import interaction_range  # forces imports this module
+
+        return interaction_range(self)
 
     def tension_matrix(self) -> list[list[float]]:
         """Line tensions ``Lambda_ab``, a, b in (1, 2, M) (MODEL.md, "Differential line tension").
