@@ -63,6 +63,24 @@ def test_progress_rate_excludes_the_first_step_and_resume_shows_last_values(
     assert "gamma=0.7000 M=3.000 100 steps/s ETA 0:00:04" in line
 
 
+def test_progress_shows_the_current_rate_and_the_mean(monkeypatch) -> None:
+    """After a slow stretch the line shows the rate since the last line, not the mean."""
+    from torchrings import progress as P
+
+    now = [0.0]
+    monkeypatch.setattr(P.time, "perf_counter", lambda: now[0])
+    lines: list[str] = []
+    monkeypatch.setattr(P.log, "info", lambda msg: lines.append(msg))
+    prog = P.Progress(10_000, dt=0.01, every=10.0, live=False)
+    prog.update(1)                    # the first step, at t = 0
+    now[0] = 10.0
+    prog.update(101)                  # 100 steps in 10 s: a log line at 10 steps/s
+    now[0] = 20.0
+    prog.update(1101)                 # 1000 steps in the next 10 s
+    assert "10 steps/s ETA" in lines[0]
+    assert "100 steps/s (mean 55) ETA 0:01:29" in lines[1]
+
+
 def test_multirun_two_jobs_write_tensorboard_and_h5md(tmp_path: Path) -> None:
     run(["-m", "Pe=0.2,0.4", *SMALL, "t_max=1", f"out={tmp_path / 'out'}"], cwd=tmp_path)
     jobs = sorted(p.name for p in (tmp_path / "out").iterdir() if p.is_dir())

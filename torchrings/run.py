@@ -368,7 +368,7 @@ class Job:
                     for b, v in enumerate(per[k]):
                         scalars[f"replicas/{k}_{b}"] = v
             if progress is not None:
-                scalars["perf/steps_per_s"] = progress.rate(step)
+                scalars["perf/steps_per_s"] = progress.current_rate(step)
             scalars["perf/neighbour_builds"] = sim.nlist.n_builds
             self._tb("scalars", step, scalars)
             if progress is not None:
