@@ -8,7 +8,6 @@ tries first and turns a directory that cannot be created or written into one lin
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -16,14 +15,13 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from .io.atomic import ensure_writable_dir
+
 
 def _check(directory: str, what: str) -> None:
     path = Path(directory)
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write-test.{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
+        ensure_writable_dir(path)
     except OSError as err:
         print(f"torchrings.run: error: cannot use {path} as the {what}: "
               f"{err.strerror or err}", file=sys.stderr, flush=True)

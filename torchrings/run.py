@@ -29,7 +29,12 @@ from omegaconf import DictConfig, OmegaConf
 from . import config as C
 from . import stopsignals
 from .forces import energy_terms
-from .io.atomic import OutputError, atomic_write, remove_orphaned_temporaries
+from .io.atomic import (
+    OutputError,
+    atomic_write,
+    ensure_writable_dir,
+    remove_orphaned_temporaries,
+)
 from .io.checkpoint import (
     CORRUPT_DIR,
     CorruptCheckpoint,
@@ -183,10 +188,7 @@ class Job:
     def _open_job_dir(self) -> None:
         """Create the job directory, take its lock, then start its run.log."""
         try:
-            self.job_dir.mkdir(parents=True, exist_ok=True)
-            probe = self.job_dir / f".write-test.{os.getpid()}"
-            probe.write_bytes(b"")
-            probe.unlink()
+            ensure_writable_dir(self.job_dir)
         except OSError as err:
             raise JobError(f"cannot use {self.job_dir} as the job directory: "
                            f"{err.strerror or err}") from None

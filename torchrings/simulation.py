@@ -229,14 +229,11 @@ class Simulation:
         Saving changes nothing: the Verlet list is stored as the positions it was built
         at (with its capacity), and :meth:`load_state_dict` builds the same table from
         them, so a run continued from a checkpoint is bit for bit the run that never
-        stopped, whenever the checkpoint was taken. The displacement read for the next
-        rebuild check and the interval maxima of ``check_every > 1`` are kept too.
+        stopped, whenever the checkpoint was taken. The interval maxima of
+        ``check_every > 1`` are kept too; the displacement for the next rebuild check is
+        recomputed on load from the list positions.
         """
         nl = self.nlist
-        x = self.state.positions
-        disp = nl.disp if nl.disp is not None and nl.disp_for is x else None
-        if disp is None and nl.disp2 is not None and nl.disp_for is x:
-            disp = float(nl.disp2) ** 0.5
         listed = self.step_pairs is not None and nl.reference is not None
         return {
             "state": self.state.state_dict(),
@@ -247,7 +244,6 @@ class Simulation:
                                              if self._step_capacity is not None else None),
                            **nl.bookkeeping()},
             "list_positions": nl.reference.detach().cpu().clone() if listed else None,
-            "displacement": disp,  # informative: load_state_dict recomputes it
             "interval_max": [None if v is None else float(v) for v in (nl.dmax2, nl.vmax2)],
             "since_check": nl.since_check,
             "next_check": nl.next_check,
@@ -285,7 +281,7 @@ class Simulation:
         elif listed is not None:
             self.rebuild_neighbors(at=listed)
             # the displacement from the list positions, as the step computes it (so it
-            # equals the saved one bit for bit, and is right for an edited state too)
+            # is the uninterrupted run's bit for bit, and right for an edited state too)
             x = self.state.positions
             dx = x - nl.reference
             nl.disp2, nl.disp_for = (dx * dx).sum(-1).max(), x

@@ -43,6 +43,16 @@ def describe_error(error: BaseException, path: Path) -> str:
     return reason
 
 
+def ensure_writable_dir(path: Path) -> None:
+    """Create ``path`` (and its parents) and prove it writable with a probe file; raise
+    ``OSError`` otherwise."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    probe = path / f".write-test.{os.getpid()}"
+    probe.write_bytes(b"")
+    probe.unlink()
+
+
 def fsync_dir(path: Path) -> None:
     """Make a rename inside ``path`` durable."""
     fd = os.open(path, os.O_RDONLY)
