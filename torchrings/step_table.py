@@ -23,15 +23,18 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
    not a bonded neighbour, and (same ring only) within ``sigma + skin``; the keep flags of
    each run are packed as the bits of an integer word. The per-particle counts choose the
    capacities ``(K0, K1, Q)`` (:func:`choose_capacity`) on the host.
-3. :func:`_fill_pass` finds each point's ``k``-th set bit in run order (the order in
-   which :func:`neighbor_pairs` lists the pairs) and writes its packed slot into row
-   ``k``: a gather-only loop over ``(K0, P)`` for the main part and over ``(K1, Q)`` for
-   the overflow columns; no scatter, no compaction.
+3. The main part ``(K0, P)`` is filled row by row: :func:`_pop_lowest`, one compiled
+   pointwise pass over the particles called ``K0`` times, takes each particle's lowest
+   remaining set bit (its next neighbour in run order, the order in which
+   :func:`neighbor_pairs` lists the pairs), writes its packed slot and clears the bit.
+   The few overflow columns ``(K1, Q)`` are filled by :func:`_fill_pass`, which finds
+   each slot's ``k``-th set bit directly (binary lifting), so that the ``K0`` bits
+   before them need not be popped. Gathers only: no scatter, no compaction.
 
 Only the rebuild syncs with the host (``L`` and the capacities are chosen there), as the
 eager build does. The compiled passes are shared per process; the count pass compiles
-once per ``(P, L)``, the stencil runs once per ``P`` and the fill pass once per
-``(P, K0)`` and ``(Q, K1)``. ``L`` is
+once per ``(P, L)``, the stencil runs and the row pass once per ``P`` and the overflow
+fill once per ``(Q, K1)``. ``L`` is
 rounded up so that it rarely changes, and the capacities only grow.
 """
 
@@ -342,6 +345,53 @@ def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: in
     return torch.where(found, j | (code << INDEX_BITS), P)
 
 
+def _pop_setup(words, start, first, inverse):
+    """The run words, run starts and ring-first index of every particle in original order
+    (``(ROWS, P)``, ``(ROWS, P)``, ``(P,)``), for :func:`_pop_lowest`."""
+    at = inverse.to(torch.int64)
+    return words.index_select(1, at), start.index_select(1, at), first.index_select(0, at)
+
+
+def _pop_lowest(words, start, ring_first, tagged, n: int
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One row of the main table: ``(words', slots)``.
+
+    For each particle (column), the lowest set bit of its first non-empty run is its next
+    neighbour in run order; ``slots`` holds it packed (the sentinel ``P`` when no bit is
+    left) and ``words'`` is ``words`` with that bit cleared. Pointwise over the
+    particles (the five runs are unrolled), so that it vectorizes; row ``k`` of the
+    table is the ``k``-th call. The same slots as :func:`_fill_pass`, bit for bit.
+    """
+    P = tagged.shape[0]
+    nonzero = words != 0
+    cur, st = words[ROWS - 1], start[ROWS - 1]
+    for r in range(ROWS - 2, -1, -1):
+        cur = torch.where(nonzero[r], words[r], cur)
+        st = torch.where(nonzero[r], start[r], st)
+    found = cur != 0
+    bit = _popcount((cur & -cur) - 1)  # index of the lowest set bit (garbage if none)
+    tj = tagged[torch.where(found, st + bit.to(st.dtype), 0)]
+    j = tj & TAG_MASK
+    other = (j < ring_first) | (j >= ring_first + n)
+    code = other.to(torch.int32) + (other & ((tj >> TAG_BIT) > 0)).to(torch.int32)
+    slots = torch.where(found, j | (code << INDEX_BITS), P)
+    rows, taken = [], torch.zeros_like(found)
+    for r in range(ROWS):
+        rows.append(torch.where(nonzero[r] & ~taken, words[r] & (words[r] - 1), words[r]))
+        taken = taken | nonzero[r]
+    return torch.stack(rows), slots
+
+
+def _main_rows(words, tagged, first, start, inverse, n: int, K0: int) -> torch.Tensor:
+    """The ``(K0, P)`` main table: ``K0`` calls of the compiled :func:`_pop_lowest`."""
+    w, st, ring_first = _compiled("pop_setup", _pop_setup)(words, start, first, inverse)
+    pop = _compiled("pop", _pop_lowest)
+    main = torch.empty((K0, tagged.shape[0]), dtype=torch.int32, device=tagged.device)
+    for k in range(K0):
+        w, main[k] = pop(w, st, ring_first, tagged, n)
+    return main
+
+
 def _compiled(name: str, fn: Callable) -> Callable:
     """One ``torch.compile`` per pass and process (shared by every simulation)."""
     return compile_options.compiled(name, fn)
@@ -396,9 +446,8 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     inverse = torch.empty_like(order).index_put_((order.to(torch.int64),),
                                                  torch.arange(P, device=order.device,
                                                               dtype=torch.int32))
+    main = _main_rows(words, tagged, first, start, inverse, n, K0)
     fill = _compiled("fill", _fill_pass)
-    main = fill(words, tagged, first, start, inverse,
-                torch.arange(P, device=order.device, dtype=torch.int32), n, 0, K0)
     ov_rows, ov_slot = overflow_columns(counts, K0, Q)
     ov = fill(words, tagged, first, start, inverse, ov_rows.to(torch.int32), n, K0, K1)
     return StepPairs(main, ov, ov_rows, ov_slot, (K0, K1, Q))
