@@ -128,9 +128,25 @@ def gather_separations(x: torch.Tensor, table: torch.Tensor) -> tuple[torch.Tens
     """``d_ik = x_i - x_k`` ``(P, K, 2)`` and ``r_ik`` ``(P, K)`` over the table."""
     xf = x.reshape(-1, 2)
     padded = torch.cat([xf, xf.new_full((1, 2), SENTINEL_COORD)])
-    d = xf[:, None, :] - padded[table]
+    # index_select of the flat table, not padded[table] (advanced indexing is several
+    # times slower on the CPU); the same values
+    d = xf[:, None, :] - padded.index_select(0, table.reshape(-1)).view(*table.shape, 2)
     r = torch.sqrt((d * d).sum(-1))
     return d, r
+
+
+def gather_distances(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """``r_ik`` ``(P, K)`` over the table alone (what the energies read), from one gather
+    per coordinate plane; equal to ``gather_separations(x, table)[1]``."""
+    xf = x.reshape(-1, 2)
+    sentinel = xf.new_full((1,), SENTINEL_COORD)
+    flat = table.reshape(-1)
+    out = []
+    for a in range(2):
+        plane = torch.cat([xf[:, a], sentinel])
+        out.append(xf[:, a, None] - plane.index_select(0, flat).view(table.shape))
+    dx, dy = out
+    return torch.sqrt(dx * dx + dy * dy)
 
 
 def bond_vectors(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -176,14 +192,22 @@ class Geometry:
         return gather_separations(self.x, self.pairs.table)
 
     @cached_property
+    def distances(self) -> torch.Tensor:
+        """``r_ik`` ``(P, K)`` over the table: from :attr:`separations` when they are
+        computed, else by :func:`gather_distances` (cheaper; energies need no ``d_ik``)."""
+        if "separations" in self.__dict__:
+            return self.separations[1]
+        return gather_distances(self.x, self.pairs.table)
+
+    @cached_property
     def pair_coefficients(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Core and adhesion coefficients of ``d_ik`` (:func:`pair_magnitudes`)."""
-        return pair_magnitudes(self.separations[1], self.pairs.other, self.c)
+        return pair_magnitudes(self.distances, self.pairs.other, self.c)
 
     @cached_property
     def tension(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(Lambda_i, n_contacts)`` (:func:`contact_tension`)."""
-        return contact_tension(self.separations[1], self.pairs, self.rn, self.types,
+        return contact_tension(self.distances, self.pairs, self.rn, self.types,
                                self.system, self.c)
 
 
@@ -271,14 +295,15 @@ def pair_magnitudes(r: torch.Tensor, other: torch.Tensor, c: Coefficients
 
 def core_energy(g: Geometry) -> torch.Tensor:
     """``eps_c/2 (r/sigma - 1)^2`` for ``r <= sigma``, each pair once."""
-    c, r = g.c, g.separations[1]
+    c, r = g.c, g.distances
     e = torch.where(r <= c.sigma, 0.5 * c.eps_c * (r / c.sigma - 1.0) ** 2, 0.0)
     return 0.5 * e.sum()
 
 
 def core_force(g: Geometry) -> torch.Tensor:
     """``F_i = -(eps_c/sigma) sum_k (r_ik/sigma - 1) rhat_ik`` over ``r_ik <= sigma``."""
-    return _row_sum(g.pair_coefficients[0], g.separations[0], g.x.shape)
+    d = g.separations[0]  # first, so that g.distances reuses its r_ik
+    return _row_sum(g.pair_coefficients[0], d, g.x.shape)
 
 
 CORE = Term("core", ("eps_c", "sigma"), core_force, core_energy, pair_range="sigma",
@@ -287,7 +312,7 @@ CORE = Term("core", ("eps_c", "sigma"), core_force, core_energy, pair_range="sig
 
 def adhesion_energy(g: Geometry) -> torch.Tensor:
     """``eps_adh/2 (r/sigma - 1)^2`` for ``sigma < r <= l_adh``, other rings, each pair once."""
-    c, r = g.c, g.separations[1]
+    c, r = g.c, g.distances
     mask = g.pairs.other & (r > c.sigma) & (r <= c.l_adh)
     e = torch.where(mask, 0.5 * c.eps_adh * (r / c.sigma - 1.0) ** 2, 0.0)
     return 0.5 * e.sum()
@@ -296,7 +321,8 @@ def adhesion_energy(g: Geometry) -> torch.Tensor:
 def adhesion_force(g: Geometry) -> torch.Tensor:
     """``F_i = -(eps_adh/sigma) sum_k (r_ik/sigma - 1) rhat_ik`` over other rings'
     ``sigma < r_ik <= l_adh``."""
-    return _row_sum(g.pair_coefficients[1], g.separations[0], g.x.shape)
+    d = g.separations[0]  # first, so that g.distances reuses its r_ik
+    return _row_sum(g.pair_coefficients[1], d, g.x.shape)
 
 
 ADHESION = Term("adhesion", ("eps_adh", "sigma", "l_adh"), adhesion_force, adhesion_energy,
