@@ -14,6 +14,7 @@ checkpoint_every: 50.0
 keep_checkpoints: 1
 progress_every: 60.0
 resume: auto
+summary: true
 compile: true
 threads: 1
 skin: 1.0
