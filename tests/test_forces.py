@@ -306,3 +306,33 @@ def test_float32_forces_close_to_float64(dense_params, dense_state):
         assert f32[term].dtype == torch.float32
         # measured: <= 3.6e-6 relative (area term largest)
         assert rel_err(f32[term].double(), f64[term]) < 1e-4, term
+
+
+@pytest.mark.parametrize("which", ["dense_state", "dense_state_2"])
+def test_distances_alone_equal_the_separations_and_keep_the_energies(which, dense_params,
+                                                                     request):
+    """``Geometry.distances`` (one gather per coordinate plane, what the energies read)
+    equals the ``r_ik`` of the ``(P, K, 2)`` separations bit for bit, sentinel slots
+    included, and is reused once the separations exist."""
+    from torchrings.forces import (
+        Geometry,
+        build_pairs,
+        coefficients,
+        gather_distances,
+        gather_separations,
+    )
+
+    state = request.getfixturevalue(which)
+    pairs = build_pairs(state, dense_params.cutoff + 0.5)
+    for dtype in (torch.float64, torch.float32):
+        x = state.positions.to(dtype)
+        d, r = gather_separations(x, pairs.table)
+        r_alone = gather_distances(x, pairs.table)
+        assert torch.equal(r_alone, r)
+        real = pairs.table < x.shape[0] * x.shape[1]
+        assert int(real.sum()) > x.shape[0] * x.shape[1]  # a dense table, not a toy
+        assert float(r[real].min()) < dense_params.sigma < float(r[real].max())
+    c = coefficients(dense_params, state.n_systems, state.device, state.dtype)
+    g = Geometry(state.positions, state.types, state.system, pairs, c)
+    _ = g.separations
+    assert g.distances is g.separations[1]
