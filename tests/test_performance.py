@@ -147,3 +147,24 @@ def test_compiled_equals_eager_and_compiles_once_per_shape():
     again.run(10)
     assert counters["stats"]["unique_graphs"] == graphs
     assert torch.equal(comp.state.positions, again.state.positions)
+
+
+@pytest.mark.skipif(not _compiled_available(), reason="torch.compile unavailable")
+def test_simulation_energy_terms_compiled_and_eager_equal_the_public_energies():
+    """What the runner logs (``Simulation.energy_terms``, compiled with the step) equals
+    ``tr.energy_terms`` on a fresh full neighbour search, term by term, on a dense
+    deformed state; the eager simulation's equals it on the same pairs exactly."""
+    p = ModelParams(N=40, Lambda=10.0)
+    comp = _sim(p, tr.init_state(p, seed=6), seed=2, compile=True)
+    comp.run(25)
+    want = tr.energy_terms(comp.state, p)  # its own search, no skin reuse
+    got = comp.energy_terms()
+    assert set(got) == set(want) == {"perimeter", "area", "core", "adhesion", "wall"}
+    for k in want:
+        assert float(want[k]) > 0, k  # every term is active in this state
+        assert float(got[k]) == pytest.approx(float(want[k]), rel=1e-12), k
+    eager = _sim(p, comp.state, seed=2)
+    eager.rebuild_neighbors()
+    same = tr.energy_terms(eager.state, p, pairs=eager.pairs)
+    assert {k: float(v) for k, v in eager.energy_terms().items()} == {
+        k: float(v) for k, v in same.items()}

@@ -28,7 +28,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import config as C
 from . import stopsignals
-from .forces import energy_terms
 from .io.atomic import (
     OutputError,
     atomic_write,
@@ -108,7 +107,7 @@ def measure(sim: Simulation) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     per = {k: np.asarray(torch.as_tensor(v).detach().cpu(), dtype=np.float64)
            for k, v in observables_per_replica(sim.state, sim.params_list).items()}
     B = sim.state.n_systems
-    energies = energy_terms(sim.state, sim.params_list, pairs=sim.pairs)
+    energies = sim.energy_terms()
     means = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
              for k, v in per.items()}
     for k, v in energies.items():

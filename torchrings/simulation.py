@@ -7,7 +7,16 @@ from dataclasses import replace
 
 import torch
 
-from .forces import PairData, as_param_list, coefficients, same_ring_range
+from . import compile_options
+from .forces import (
+    PairData,
+    as_param_list,
+    build_pairs,
+    coefficients,
+    compute_energy_terms,
+    interaction_range,
+    same_ring_range,
+)
 from .integrate import compiled_step, fused_step
 from .kernels import EAGER_BLOCK, step_constants
 from .neighbors import SPEED_MARGIN, VerletList  # noqa: F401  (SPEED_MARGIN: was here)
@@ -117,6 +126,26 @@ class Simulation:
         if self._pairs is None and self.step_pairs is not None:
             self._pairs = self.step_pairs.pair_data()
         return self._pairs
+
+    def energy_terms(self) -> dict[str, torch.Tensor]:
+        """Every conservative energy of the current state (MODEL.md, "Energy"; one 0-d
+        tensor per term of :data:`torchrings.forces.TERMS`, summed over replicas) on the
+        step's pairs (:attr:`pairs`): what the runner logs at each record.
+
+        Equal to ``torchrings.energy_terms(sim.state, sim.params_list, sim.pairs)``; with
+        ``compile=True`` computed by one compiled function (recompiled only when the
+        table's capacity grows), so equal to rounding. Before the first step (no table
+        yet) the pairs come from a search of their own, which leaves the Verlet list as
+        it is.
+        """
+        s = self.state
+        pairs = self.pairs
+        if pairs is None:  # before the first step: a search of its own, the list untouched
+            return compute_energy_terms(s.positions, build_pairs(s, interaction_range(self.coeffs)),
+                                        self.coeffs, s.types, s.system)
+        fn = (compile_options.compiled("energies", compute_energy_terms) if self.compiled
+              else compute_energy_terms)
+        return fn(s.positions, pairs, self.coeffs, s.types, s.system)
 
     def rebuild_neighbors(self, at: torch.Tensor | None = None) -> None:
         """Rebuild the Verlet list now (also done automatically when needed), from the
