@@ -11,10 +11,9 @@ from . import compile_options
 from .forces import (
     PairData,
     as_param_list,
-    build_pairs,
     coefficients,
     compute_energy_terms,
-    interaction_range,
+    energy_terms,
     same_ring_range,
 )
 from .integrate import compiled_step, fused_step
@@ -141,8 +140,7 @@ class Simulation:
         s = self.state
         pairs = self.pairs
         if pairs is None:  # before the first step: a search of its own, the list untouched
-            return compute_energy_terms(s.positions, build_pairs(s, interaction_range(self.coeffs)),
-                                        self.coeffs, s.types, s.system)
+            return energy_terms(s, self.params_list)
         fn = (compile_options.compiled("energies", compute_energy_terms) if self.compiled
               else compute_energy_terms)
         return fn(s.positions, pairs, self.coeffs, s.types, s.system)
