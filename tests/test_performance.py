@@ -168,3 +168,19 @@ def test_simulation_energy_terms_compiled_and_eager_equal_the_public_energies():
     same = tr.energy_terms(eager.state, p, pairs=eager.pairs)
     assert {k: float(v) for k, v in eager.energy_terms().items()} == {
         k: float(v) for k, v in same.items()}
+
+
+@pytest.mark.skipif(not _compiled_available(), reason="torch.compile unavailable")
+def test_compiled_record_energies_are_one_graph():
+    """The runner's compiled energies trace as one graph, with the step table's pairs
+    derived inside it: ``functools.cached_property`` (a lock on Python < 3.12) split
+    them into five graphs with eager code between them."""
+    from torchrings.simulation import _table_energy_terms
+
+    p = ModelParams(N=40, Lambda=10.0)
+    sim = _sim(p, tr.init_state(p, seed=6), seed=2, compile=True)
+    sim.run(3)
+    s = sim.state
+    explained = torch._dynamo.explain(_table_energy_terms)(
+        s.positions, sim.step_pairs.tensors(), sim.coeffs, s.types, s.system)
+    assert (explained.graph_count, explained.graph_break_count) == (1, 0)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
 
 import torch
 
@@ -162,6 +161,28 @@ def _row_sum(coef: torch.Tensor, d: torch.Tensor, shape: torch.Size) -> torch.Te
 
 
 # ---------------------------------------------------------------------- geometry
+class cached_property:  # noqa: N801  (named as the functools one it replaces)
+    """A property computed on first use and then kept in the instance's ``__dict__``.
+
+    ``functools.cached_property`` takes a lock on Python < 3.12, which ``torch.compile``
+    cannot trace: every :class:`Geometry` property broke the compiled energies into
+    separate graphs with eager code between them. This one takes no lock (a
+    :class:`Geometry` lives inside one call)."""
+
+    def __init__(self, fn: Callable) -> None:
+        self.fn, self.name, self.__doc__ = fn, fn.__name__, fn.__doc__
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj: object, owner: type | None = None):
+        if obj is None:
+            return self
+        value = self.fn(obj)
+        obj.__dict__[self.name] = value
+        return value
+
+
 class Geometry:
     """What the terms read, each computed once on first use and shared.
 

@@ -128,13 +128,16 @@ def ring_neighbor_table(centres: torch.Tensor, cutoff: float,
     slack = 16.0 * torch.finfo(c.dtype).eps * scale + 1e-12
     table, _ = radius_table(pts, cutoff + slack)
     valid = table < R
-    j = table.clamp(max=R - 1)
-    d = c[j] - c[:, None, :]
-    keep = valid & ((d * d).sum(-1) <= cutoff * cutoff) & (system[j] == system[:, None])
-    table = torch.where(keep, table, R)
+    j = table.clamp(max=R - 1).reshape(-1)
+    dx = c[:, 0].index_select(0, j).view(table.shape) - c[:, 0, None]
+    dy = c[:, 1].index_select(0, j).view(table.shape) - c[:, 1, None]
+    keep = valid & (dx * dx + dy * dy <= cutoff * cutoff)
+    if n_systems > 1:
+        keep &= system.index_select(0, j).view(table.shape) == system[:, None]
+    table = torch.where(keep, table.to(torch.int32), R)  # int32 sorts faster
     table = torch.sort(table, dim=1).values
     width = max(int(keep.sum(1).max()), 1)
-    return table[:, :width].contiguous()
+    return table[:, :width].to(torch.int64)
 
 
 def neighbor_type_counts(table: torch.Tensor,

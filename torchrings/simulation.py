@@ -9,6 +9,7 @@ import torch
 
 from . import compile_options
 from .forces import (
+    Coefficients,
     PairData,
     as_param_list,
     coefficients,
@@ -39,6 +40,18 @@ MAX_STEP_MOTION = 1.0
 class Divergence(RuntimeError):
     """The system blew up: non-finite positions, or a particle moved more than
     :data:`MAX_STEP_MOTION` sigma in one step (the message names the step and dt)."""
+
+
+def _table_energy_terms(x: torch.Tensor, table: tuple[torch.Tensor, ...], c: Coefficients,
+                        types: torch.Tensor, system: torch.Tensor
+                        ) -> dict[str, torch.Tensor]:
+    """:func:`compute_energy_terms` on the pairs of a :class:`StepPairs` given by its
+    :meth:`StepPairs.tensors`: the compiled record's energies, in one graph with
+    :meth:`StepPairs.pair_data`."""
+    main, ov, ov_rows, ov_slot = table
+    K0, P = main.shape
+    pairs = StepPairs(main, ov, ov_rows, ov_slot, (K0, ov.shape[0], ov.shape[1])).pair_data()
+    return compute_energy_terms(x, pairs, c, types, system)
 
 
 class Simulation:
@@ -138,12 +151,12 @@ class Simulation:
         it is.
         """
         s = self.state
-        pairs = self.pairs
-        if pairs is None:  # before the first step: a search of its own, the list untouched
+        if self.step_pairs is None:  # before the first step: a search of its own
             return energy_terms(s, self.params_list)
-        fn = (compile_options.compiled("energies", compute_energy_terms) if self.compiled
-              else compute_energy_terms)
-        return fn(s.positions, pairs, self.coeffs, s.types, s.system)
+        if self.compiled:  # the table's pairs are derived inside the compiled graph
+            return compile_options.compiled("energies", _table_energy_terms)(
+                s.positions, self.step_pairs.tensors(), self.coeffs, s.types, s.system)
+        return compute_energy_terms(s.positions, self.pairs, self.coeffs, s.types, s.system)
 
     def rebuild_neighbors(self, at: torch.Tensor | None = None) -> None:
         """Rebuild the Verlet list now (also done automatically when needed), from the
