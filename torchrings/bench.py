@@ -8,11 +8,11 @@ start), so that the transient of the regular polygons, which rebuilds the list m
 often, is not timed; every configuration then starts from that equilibrated state.
 
 Every configuration (size x dtype x mode x device) runs in a fresh subprocess, so that
-its peak memory (``ru_maxrss``; on CUDA ``torch.cuda.max_memory_allocated``) is its own
-and a compiled step is compiled in that process (the compile time is reported apart and
-never enters the step time). The timed part is ``--repeats`` segments of ``--steps``
-steps run back to back; the table gives the best segment (the machine may be shared)
-and the JSON keeps every segment.
+its peak memory (``VmHWM`` on Linux, see :func:`_rss_mib`; on CUDA
+``torch.cuda.max_memory_allocated``) is its own and a compiled step is compiled in that
+process (the compile time is reported apart and never enters the step time). The timed
+part is ``--repeats`` segments of ``--steps`` steps run back to back; the table gives the
+best segment (the machine may be shared) and the JSON keeps every segment.
 
 Reported per configuration: particle-steps per second ``B N n steps / s``, ms per step,
 the rebuilds per step and the mean time of one rebuild (both in the best segment; the
@@ -97,7 +97,21 @@ def machine_info() -> dict[str, Any]:
 
 
 def _rss_mib() -> float:
-    """Peak resident set size of this process so far (MiB)."""
+    """Peak resident set size of this process so far (MiB).
+
+    On Linux the high-water mark of this process's own memory (``VmHWM`` of
+    ``/proc/self/status``). Not ``ru_maxrss``: Linux carries it across ``fork`` and
+    ``exec``, so in a configuration's subprocess it would report the parent's memory
+    (which held the equilibration of the largest system) whenever that was larger.
+    Elsewhere ``ru_maxrss``.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r / 1024.0 if sys.platform != "darwin" else r / 2**20
 

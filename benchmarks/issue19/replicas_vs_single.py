@@ -29,7 +29,8 @@ def load(path: str) -> RingState:
 
 small = load("/tmp/ck1k.pt")
 parts = [small.replica(b) for b in (0, 1, 2, 3, 0, 1, 2, 3, 0, 1)]
-states = {"10 x 1000": (stack_replicas(parts), 1000), "1 x 10^4": (load("/tmp/ck10k.pt").replica(0), 10000)}
+states = {"10 x 1000": (stack_replicas(parts), 1000),
+          "1 x 10^4": (load("/tmp/ck10k.pt").replica(0), 10000)}
 sims = {}
 for name, (st, N) in states.items():
     sim = Simulation(ModelParams(N=N, Pe=0.4, Lambda=10.0), st, seed=7, compile=True)
