@@ -119,6 +119,7 @@ def ring_neighbor_table(centres: torch.Tensor, cutoff: float,
     if bool(bad.any()):
         raise ValueError(f"{int(bad.sum())} ring centre(s) are not finite (first: ring "
                          f"{int(torch.nonzero(bad)[0])}); the state has diverged")
+    by_system = system is not None or n_systems > 1
     if system is None:
         system = torch.zeros(R, dtype=torch.int64, device=device)
     pts = c
@@ -132,7 +133,7 @@ def ring_neighbor_table(centres: torch.Tensor, cutoff: float,
     dx = c[:, 0].index_select(0, j).view(table.shape) - c[:, 0, None]
     dy = c[:, 1].index_select(0, j).view(table.shape) - c[:, 1, None]
     keep = valid & (dx * dx + dy * dy <= cutoff * cutoff)
-    if n_systems > 1:
+    if by_system:
         keep &= system.index_select(0, j).view(table.shape) == system[:, None]
     table = torch.where(keep, table.to(torch.int32), R)  # int32 sorts faster
     table = torch.sort(table, dim=1).values
@@ -230,8 +231,9 @@ def ring_neighbors(state: RingState, params: ModelParams | Sequence[ModelParams]
     rings of different replicas are never neighbours.
     """
     p = _model_params(params)
+    system = state.system if state.n_systems > 1 else None  # one system: nothing to check
     return ring_neighbor_table(ring_centres(state.positions), neighbor_cutoff(p),
-                               state.system, state.n_systems)
+                               system, state.n_systems)
 
 
 def cluster_labels(state: RingState,

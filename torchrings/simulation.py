@@ -49,8 +49,8 @@ def _table_energy_terms(x: torch.Tensor, table: tuple[torch.Tensor, ...], c: Coe
     :meth:`StepPairs.tensors`: the compiled record's energies, in one graph with
     :meth:`StepPairs.pair_data`."""
     main, ov, ov_rows, ov_slot = table
-    K0, P = main.shape
-    pairs = StepPairs(main, ov, ov_rows, ov_slot, (K0, ov.shape[0], ov.shape[1])).pair_data()
+    capacity = (main.shape[0], ov.shape[0], ov.shape[1])
+    pairs = StepPairs(main, ov, ov_rows, ov_slot, capacity).pair_data()
     return compute_energy_terms(x, pairs, c, types, system)
 
 
