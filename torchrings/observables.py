@@ -119,7 +119,7 @@ def ring_neighbor_table(centres: torch.Tensor, cutoff: float,
     if bool(bad.any()):
         raise ValueError(f"{int(bad.sum())} ring centre(s) are not finite (first: ring "
                          f"{int(torch.nonzero(bad)[0])}); the state has diverged")
-    by_system = system is not None or n_systems > 1
+    by_system = system is not None  # else one system: nothing to check
     if system is None:
         system = torch.zeros(R, dtype=torch.int64, device=device)
     pts = c
