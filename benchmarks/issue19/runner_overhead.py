@@ -23,6 +23,7 @@ import pstats
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -55,16 +56,13 @@ ck = torch.load(ckpt_path, weights_only=False)
 settled = RingState.from_state_dict(ck["sim"]["state"]).replica(0)
 
 
-def simulation(self, _ckpt):
-    """Start from the settled state (step counter reset) instead of the lattice."""
-    from dataclasses import replace
-
-    return Simulation(self.params, replace(settled, step=0), seed=C.replica_seeds(self.cfg),
-                      skin=self.cfg["skin"], check_every=self.cfg["check_every"],
-                      compile=self.cfg["compile"])
+def settled_start(*_args, **_kwargs) -> RingState:
+    """The job's initial state: the settled one (step counter reset), not the lattice;
+    the job builds its simulation from it as it would from ``init_state``."""
+    return replace(settled, step=0)
 
 
-run.Job._simulation = simulation
+run.init_state = settled_start
 #: RECORD_PROFILE=1: cProfile the records and checkpoints and print their top entries
 profiles = ({"record": cProfile.Profile(), "checkpoint": cProfile.Profile()}
             if os.environ.get("RECORD_PROFILE") else {})
