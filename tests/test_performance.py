@@ -184,3 +184,89 @@ def test_compiled_record_energies_are_one_graph():
     explained = torch._dynamo.explain(_table_energy_terms)(
         s.positions, sim.step_pairs.tensors(), sim.coeffs, s.types, s.system)
     assert (explained.graph_count, explained.graph_break_count) == (1, 0)
+
+
+def test_adaptive_skin_rule_follows_the_measured_list_life():
+    """Every SKIN_WINDOW lists the skin becomes skin (target / mean life)^(1/4), rounded
+    to SKIN_QUANTUM, within its range, and only when that moves it by more than the
+    hysteresis (twice as much to reverse its last move)."""
+    from torchrings.neighbors import SKIN_WINDOW, VerletList
+
+    nl = VerletList(cutoff=1.5, skin=1.0, ring_size=10, target_steps=20,
+                    skin_range=(0.2, 2.0))
+
+    def retire(life):
+        for _ in range(SKIN_WINDOW):
+            nl.age = life
+            nl._adapt_skin()
+
+    nl.age = 320
+    for _ in range(SKIN_WINDOW - 1):
+        nl._adapt_skin()
+    assert nl.skin == 1.0  # not before a full window
+    nl._adapt_skin()
+    assert nl.skin == 0.5  # 1.0 * (20 / 320)^(1/4)
+    retire(27)  # factor 0.93: within the hysteresis
+    assert nl.skin == 0.5
+    retire(23)  # factor 0.966
+    assert nl.skin == 0.5
+    retire(14)  # factor 1.093: up, against the last move, needs more than 1.2
+    assert nl.skin == 0.5
+    retire(9)  # factor 1.221: 0.61, rounded to 0.6
+    assert nl.skin == 0.6 and nl.window[2] == 1
+    retire(1)  # factor 2.11: 1.27, rounded to 1.25
+    assert nl.skin == 1.25
+    retire(1)  # 2.64, clipped to the range
+    assert nl.skin == 2.0
+    fixed = VerletList(cutoff=1.5, skin=1.0, ring_size=10)
+    for _ in range(3 * SKIN_WINDOW):
+        fixed.age = 500
+        fixed._adapt_skin()
+    assert fixed.skin == 1.0
+    with pytest.raises(ValueError, match="skin_steps"):
+        VerletList(cutoff=1.5, skin=1.0, ring_size=10, target_steps=-1)
+
+
+def test_adaptive_skin_shrinks_keeps_every_pair_and_resumes_bitwise():
+    """A slow system (Pe = 0.05) with ``skin_steps``: the skin shrinks from 1.0, the
+    table is chosen afresh for it (K0 shrinks), every pair within the interaction range
+    stays in the step's table through the changes (the forces equal those of a fresh
+    search at every step checked), and a checkpoint taken after a change resumes bit
+    for bit, the skin's window included."""
+    p = ModelParams(N=40, Lambda=10.0, Pe=0.05)
+    s = tr.init_state(p, seed=2)
+    a = _sim(p, s, seed=5, skin=1.0, skin_steps=10)
+    a.run(60)
+    cap_wide = a.step_pairs.capacity
+    checked = 0
+    for k in range(900):
+        a.step()
+        if k % 50 == 0:
+            want = tr.forces(a.state, p)  # its own search of the pairs
+            got = step_force(a.state.positions, a.step_pairs, a._lam_rows, a._k)
+            assert float((got - want).abs().max()) < 1e-12 * float(want.abs().max())
+            checked += 1
+    assert a.nlist.skin <= 0.5  # it shrank, twice (1.0 -> 0.85 -> 0.5)
+    assert a.step_pairs.capacity[0] < cap_wide[0]  # the thinner list has a narrower table
+    buf = _roundtrip(a.state_dict())
+    skin_then, window_then = a.nlist.skin, list(a.nlist.window)
+    a.run(600)
+    assert a.nlist.skin < skin_then  # the continuation crosses a change of the skin
+    b = _sim(p, tr.init_state(p, seed=9), seed=0, skin=1.0, skin_steps=10)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    assert b.nlist.skin == skin_then and b.nlist.window == window_then
+    b.run(600)
+    assert torch.equal(a.state.positions, b.state.positions)
+    assert a.nlist.skin == b.nlist.skin and a.nlist.window == b.nlist.window
+    # the fixed-skin run of the same start never changes its skin
+    c = _sim(p, s, seed=5, skin=1.0)
+    c.run(300)
+    assert c.nlist.skin == 1.0
+    # sparse checks (the CUDA setting) adapt the same way and never let a particle
+    # leave skin/2 of the list in use unnoticed
+    d = _sim(p, s, seed=5, skin=1.0, skin_steps=10, check_every=4)
+    for _ in range(960):
+        d.step()
+        disp = float(d.nlist.max_displacement(d.state.positions))
+        assert disp <= 0.5 * d.nlist.skin + 1e-12
+    assert d.nlist.skin < 1.0  # it adapted

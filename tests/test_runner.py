@@ -174,6 +174,7 @@ def test_kill9_then_resume_is_bitwise_equal(tmp_path: Path) -> None:
     ("f=1.5", "f"),
     ("resume=sometimes", "resume"),
     ("replica_seed=[1,2]", "replica_seed"),  # replicas = 1
+    ("skin_steps=-5", "skin_steps"),
 ])
 def test_bad_input_exits_nonzero_naming_the_key(tmp_path: Path, override: str,
                                                 key: str) -> None:
@@ -198,6 +199,8 @@ def test_identity_of_jobs_without_replica_seed_is_unchanged() -> None:
 
     assert C.identity_hash(ident([])) == "bc4d100316597de2"
     assert C.identity_hash(ident(["+experiment=fig3", "Pe=0.2"])) == "c01c5a7fcc6b892a"
+    # the adaptive skin is a performance knob: it can be switched on for a job under way
+    assert C.identity_hash(ident(["skin_steps=20"])) == "bc4d100316597de2"
     seeded = ident(["replicas=2", "replica_seed=[3,3]"])
     assert seeded["replica_seed"] == [3, 3]
     assert C.identity_hash(seeded) != C.identity_hash(ident(["replicas=2"]))

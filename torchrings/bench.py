@@ -163,7 +163,8 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     skin = DEFAULT_SKIN if cfg.get("skin") is None else float(cfg["skin"])
     sim = Simulation(params, state, seed=cfg["seed"] + 1, skin=skin,
                      check_every=int(cfg.get("check_every") or 1),
-                     compile=cfg["mode"] == "compiled")
+                     compile=cfg["mode"] == "compiled",
+                     skin_steps=int(cfg.get("skin_steps") or 0))
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
 
@@ -293,6 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settle", type=int, default=20,
                     help="untimed steps of each configuration after its first step")
     ap.add_argument("--skin", type=float, default=None, help="Verlet skin (default: engine's)")
+    ap.add_argument("--skin-steps", type=int, default=0,
+                    help="adaptive skin: target steps per list (default 0: fixed skin); "
+                         "give --settle enough steps for it to settle")
     ap.add_argument("--check-every", type=int, default=0,
                     help="rebuild check interval (default 1 on CPU, 8 on CUDA)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's)")
@@ -341,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
                                "dtype": dtype, "mode": mode, "steps": args.steps,
                                "segment_s": args.segment_s, "repeats": args.repeats,
                                "settle": args.settle, "skin": args.skin,
+                               "skin_steps": args.skin_steps,
                                "check_every": args.check_every or
                                (8 if device.startswith("cuda") else 1),
                                "threads": args.threads or info["threads"],

@@ -26,7 +26,7 @@ from .params import PER_REPLICA_KEYS, ModelParams
 NON_IDENTITY_KEYS = (
     "t_max", "log_every", "frame_every", "snapshot_every", "checkpoint_every",
     "keep_checkpoints", "progress_every", "resume", "device", "compile", "threads",
-    "check_every", "out", "cluster", "summary",
+    "check_every", "skin_steps", "out", "cluster", "summary",
 )
 
 
@@ -58,6 +58,7 @@ class JobConfig:
     compile: bool = False
     threads: int = 0
     skin: float = 1.0
+    skin_steps: int = 0
     check_every: int = 1
     out: str = "outputs"
 
@@ -115,6 +116,7 @@ def validate(cfg: dict[str, Any]) -> None:
     need("threads", cfg["threads"] >= 0, "threads >= 0 (0 = automatic)")
     need("skin", cfg["skin"] > 0, "skin > 0")
     need("check_every", cfg["check_every"] >= 1, "check_every >= 1")
+    need("skin_steps", cfg["skin_steps"] >= 0, "skin_steps >= 0 (0: a fixed skin)")
     for key in ("replica_Pe", "replica_Lambda", "replica_seed"):
         if cfg.get(key) is not None:
             need(key, len(cfg[key]) == cfg["replicas"], f"a list of length replicas = "

@@ -30,6 +30,13 @@ CELLS_PER_CUTOFF = 2
 #: With ``check_every > 1``: factor on the last seen per-step displacement when planning
 #: the next check (the list must last until then).
 SPEED_MARGIN = 1.5
+#: Adaptive skin (``target_steps > 0``): lists over which the mean list life is measured
+#: before the skin is reconsidered, the step in which the skin moves, and the relative
+#: change below which it stays (twice that to reverse the last move), so that the skin,
+#: and with it the compiled shapes, change rarely and never flip back and forth.
+SKIN_WINDOW = 8
+SKIN_QUANTUM = 0.05
+SKIN_HYSTERESIS = 0.10
 
 
 def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
@@ -296,6 +303,17 @@ class VerletList:
     no particle leaves ``skin/2`` unnoticed, and if one did anyway a ``RuntimeError`` is
     raised (never a silently missed pair).
 
+    The skin may adapt (``target_steps > 0``): every :data:`SKIN_WINDOW` lists the mean
+    number of steps a list lasted, ``T``, is compared with ``target_steps`` and the skin
+    for the next lists becomes ``skin (target_steps / T)^(1/4)`` (rounded to
+    :data:`SKIN_QUANTUM`, kept within ``skin_range``, changed only when it moves by more
+    than :data:`SKIN_HYSTERESIS`, twice that against the direction of its last move).
+    The damped power converges in a few windows whether particles move ballistically
+    (``T`` grows as the skin) or diffusively (as its square). The choice depends on the
+    trajectory only, never on timings, so a run stays deterministic; the rebuild
+    criterion is the same (``skin/2`` of the list in use), so no pair is missed at any
+    skin.
+
     Attributes:
         cutoff: interaction range (``max(sigma, l_adh, l_Lambda)``).
         skin: Verlet skin.
@@ -314,14 +332,23 @@ class VerletList:
             (read each step with ``check_every = 1``).
         dmax2, vmax2: ``check_every > 1``: the largest squared displacement and per-step
             motion since the last check (0-d tensors on the device), or None.
+        target_steps, skin_range: the adaptive skin's target list life in steps (0: the
+            skin is fixed) and its bounds.
+        age: steps taken with the current list; window: ``[steps, lists, last]``: the
+            steps and lists retired since the skin was last reconsidered, and the sign of
+            its last move (0: none yet).
     """
 
     def __init__(self, cutoff: float, skin: float, ring_size: int, capacity: int = 0,
-                 growth: float = 1.25, check_every: int = 1) -> None:
+                 growth: float = 1.25, check_every: int = 1, target_steps: int = 0,
+                 skin_range: tuple[float, float] = (0.2, 2.0)) -> None:
         if not skin > 0:
             raise ValueError(f"skin = {skin} is invalid: allowed range is skin > 0")
         if check_every < 1:
             raise ValueError(f"check_every = {check_every} is invalid: allowed range is >= 1")
+        if target_steps < 0:
+            raise ValueError(f"skin_steps = {target_steps} is invalid: allowed range is >= 0 "
+                             "(0: a fixed skin)")
         self.cutoff = float(cutoff)
         self.skin = float(skin)
         self.ring_size = int(ring_size)
@@ -344,6 +371,10 @@ class VerletList:
         self.disp_for: torch.Tensor | None = None
         self.dmax2: torch.Tensor | None = None
         self.vmax2: torch.Tensor | None = None
+        self.target_steps = int(target_steps)
+        self.skin_range = (float(skin_range[0]), float(skin_range[1]))
+        self.age = 0
+        self.window = [0, 0, 0]
 
     def __repr__(self) -> str:
         return (f"VerletList(cutoff={self.cutoff}, skin={self.skin}, ring_size="
@@ -423,6 +454,31 @@ class VerletList:
     def _forget_motion(self) -> None:
         self.disp2 = self.disp = None
         self.dmax2 = self.vmax2 = None
+        self.age = 0
+
+    def _adapt_skin(self) -> None:
+        """Before a rebuild that the policy asked for: retire the current list into the
+        window and, every :data:`SKIN_WINDOW` lists, choose the skin of the next ones
+        (see the class docstring)."""
+        if not self.target_steps:
+            return
+        self.window[0] += self.age
+        self.window[1] += 1
+        if self.window[1] < SKIN_WINDOW:
+            return
+        life = self.window[0] / self.window[1]
+        last = self.window[2]
+        self.window = [0, 0, last]
+        lo, hi = self.skin_range
+        factor = (self.target_steps / max(life, 1.0)) ** 0.25
+        move = 1 if factor > 1.0 else -1
+        if abs(factor - 1.0) <= SKIN_HYSTERESIS * (2 if move == -last else 1):
+            return
+        want = round(min(hi, max(lo, round(self.skin * factor / SKIN_QUANTUM)
+                                 * SKIN_QUANTUM)), 6)
+        if want != self.skin:
+            self.skin = want
+            self.window[2] = move
 
     def is_built_for(self, positions: torch.Tensor) -> bool:
         """True when the list was built, for positions of this shape."""
@@ -448,6 +504,7 @@ class VerletList:
         """
         self.disp2, self.disp_for = d2, after
         self.disp = None
+        self.age += 1
         if self.check_every > 1:
             dx = after - before
             v2 = (dx * dx).sum(-1).max()
@@ -480,6 +537,7 @@ class VerletList:
         half = 0.5 * self.skin
         if self.check_every == 1:
             if self.displacement(positions) > half:
+                self._adapt_skin()
                 rebuild()
             return
         # sparse checks: every step since the last check must have kept within skin/2
@@ -496,6 +554,7 @@ class VerletList:
                 "have been missed; use a larger skin or a smaller check_every")
         self.speed = speed
         if disp + SPEED_MARGIN * speed > half:  # the next step might leave the skin
+            self._adapt_skin()
             rebuild()
             disp = 0.0
         self.next_check = self._safe_steps(disp)
@@ -513,4 +572,5 @@ class VerletList:
     def bookkeeping(self) -> dict[str, int]:
         """What a checkpoint needs to rebuild the same table shape."""
         return {"capacity": int(self.capacity), "n_builds": int(self.n_builds),
-                "n_grows": int(self.n_grows)}
+                "n_grows": int(self.n_grows), "age": int(self.age),
+                "skin_window": [int(v) for v in self.window]}

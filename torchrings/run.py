@@ -173,7 +173,7 @@ class Job:
         device, dtype = self._device(), getattr(torch, cfg["dtype"])
         seeds = C.replica_seeds(cfg)
         kwargs = dict(seed=seeds, skin=cfg["skin"], check_every=cfg["check_every"],
-                      compile=cfg["compile"])
+                      compile=cfg["compile"], skin_steps=cfg["skin_steps"])
         if ckpt is None:
             state = init_state(self.params[0], mode=cfg["init"], seed=seeds,
                                device=device, dtype=dtype, replicas=cfg["replicas"])

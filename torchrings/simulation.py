@@ -35,6 +35,8 @@ DEFAULT_SKIN = 1.0
 #: 0.17 sigma a step at dt = 0.01: benchmarks/RESULTS.md); a step beyond it has already
 #: invalidated the Verlet list, so the run is stopped (:class:`Divergence`).
 MAX_STEP_MOTION = 1.0
+#: Bounds of the adaptive skin (``skin_steps > 0``), in sigma.
+SKIN_RANGE = (0.2, 2.0)
 
 
 class Divergence(RuntimeError):
@@ -77,11 +79,17 @@ class Simulation:
         compile: run the step through ``torch.compile`` (static shapes: one compile per
             step-table capacity, which only grows; the compiled function is shared by
             every simulation of the process, so a resumed run does not compile again).
+        skin_steps: 0 (default) keeps the skin fixed; ``k > 0`` adapts it to the
+            measured motion so that a list lasts about ``k`` steps
+            (:class:`~torchrings.neighbors.VerletList`; ``skin`` is then the first
+            list's). A changed skin chooses the table's capacity afresh (one more compile
+            of the step per new shape). Settled, slowly coarsening states then run with a
+            thinner list: benchmarks/RESULTS.md, "Adaptive skin".
     """
 
     def __init__(self, params: ModelParams | Sequence[ModelParams], state: RingState,
                  seed: int | Sequence[int] = 0, skin: float = DEFAULT_SKIN,
-                 check_every: int = 1, compile: bool = False) -> None:
+                 check_every: int = 1, compile: bool = False, skin_steps: int = 0) -> None:
         self.params_list = as_param_list(params, state.n_systems)
         self.params = self.params_list[0]
         if state.n_per_ring != self.params.n or state.rings_per_system != self.params.N:
@@ -92,8 +100,11 @@ class Simulation:
             raise ValueError(f"check_every = {check_every} is invalid: allowed range is >= 1")
         self.state = state.clone()
         self.coeffs = coefficients(self.params_list, state.n_systems, state.device, state.dtype)
+        sigma = self.params.sigma
         self.nlist = VerletList(cutoff=self.params.cutoff, skin=float(skin),
-                                ring_size=self.params.n, check_every=int(check_every))
+                                ring_size=self.params.n, check_every=int(check_every),
+                                target_steps=int(skin_steps),
+                                skin_range=(SKIN_RANGE[0] * sigma, SKIN_RANGE[1] * sigma))
         seeds = ([int(seed) + b for b in range(state.n_systems)]
                  if isinstance(seed, int) else [int(s) for s in seed])
         if len(seeds) != state.n_systems:
@@ -107,6 +118,7 @@ class Simulation:
         self._ring_constants()
         self.step_pairs: StepPairs | None = None
         self._step_capacity: tuple[int, int, int] | None = None
+        self._table_skin = self.nlist.skin  # the skin _step_capacity was chosen for
         self._pairs: PairData | None = None
 
     def _ring_constants(self) -> None:
@@ -165,6 +177,8 @@ class Simulation:
         x = s.positions if at is None else at.to(s.device, s.dtype)
         nl = self.nlist
         self.step_pairs = self._pairs = None  # free the old tables before the build
+        if nl.skin != self._table_skin:  # the adaptive skin moved: capacities afresh
+            self._step_capacity, self._table_skin = None, nl.skin
         same_ring = same_ring_range(self.params) + nl.skin
         sp = None
         if self.compiled:  # two compiled passes; None when too dense for them
@@ -315,6 +329,7 @@ class Simulation:
         nl.speed = float(d.get("speed", 0.0))
         cap = nb.get("step_capacity")
         self._step_capacity = tuple(int(v) for v in cap) if cap is not None else None
+        self._table_skin = nl.skin
         listed = d.get("list_positions", "legacy")
         if isinstance(listed, str):  # legacy: the save rebuilt the list at these positions
             self.rebuild_neighbors()
@@ -331,3 +346,5 @@ class Simulation:
             nl.vmax2 = None if vmax is None else torch.tensor(vmax, device=dev, dtype=dt)
         nl.n_builds = int(nb["n_builds"])
         nl.n_grows = int(nb["n_grows"])
+        nl.age = int(nb.get("age", 0))
+        nl.window = [int(v) for v in nb.get("skin_window", [0, 0, 0])]

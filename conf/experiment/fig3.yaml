@@ -14,6 +14,9 @@ log_every: 1
 frame_every: 50
 snapshot_every: 100
 checkpoint_every: 25
+# long runs that settle: the adaptive skin (a performance knob, not part of the job
+# identity; benchmarks/RESULTS.md, "Adaptive skin")
+skin_steps: 20
 out: outputs/fig3
 hydra:
   sweeper:

@@ -11,6 +11,9 @@ log_every: 1
 frame_every: 100
 snapshot_every: 100
 checkpoint_every: 20
+# long runs that settle: the adaptive skin (a performance knob, not part of the job
+# identity; benchmarks/RESULTS.md, "Adaptive skin")
+skin_steps: 20
 out: outputs/fig4
 hydra:
   sweeper:
