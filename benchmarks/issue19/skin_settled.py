@@ -9,7 +9,9 @@ A skin written ``1.0@20`` is the adaptive skin (``skin_steps=20``) started at 1.
 simulation first runs WARM steps (compiles; the adaptive skin settles).
 
     python benchmarks/issue19/skin_settled.py CHECKPOINT [THREADS] [ROUNDS] [STEPS] [SKINS]
-        [WARM]
+        [WARM] [MODE]
+
+``MODE`` is ``compiled`` (default) or ``eager``.
 
 ``CHECKPOINT`` ``fresh:N`` starts instead from the bench's state: ``mixed``, N rings, the
 bench's model, 1000 eager steps (``python -m torchrings.bench``'s default warm-up).
@@ -31,6 +33,7 @@ rounds = int(sys.argv[3]) if len(sys.argv) > 3 else 6
 steps = int(sys.argv[4]) if len(sys.argv) > 4 else 200
 skins = (sys.argv[5] if len(sys.argv) > 5 else "0.6,0.8,1.0,1.2").split(",")
 warm = int(sys.argv[6]) if len(sys.argv) > 6 else steps
+compiled = (sys.argv[7] if len(sys.argv) > 7 else "compiled") == "compiled"
 
 if path.startswith("fresh:"):
     from torchrings.bench import BENCH_MODEL
@@ -50,7 +53,7 @@ else:
 sims = {}
 for name in skins:
     skin, _, target = name.partition("@")
-    sim = Simulation(params, state, seed=3, skin=float(skin), compile=True,
+    sim = Simulation(params, state, seed=3, skin=float(skin), compile=compiled,
                      skin_steps=int(target or 0))
     sim.run(warm)  # compile; the table's capacity (and an adaptive skin) settles
     sims[name] = sim
@@ -69,7 +72,8 @@ for r in range(rounds):
             counted[k] += 1
             built[k] += sim.nlist.n_builds - b0
 P = state.n_particles
-print(f"{path}: replica 0, {state.rings_per_system} rings, {rounds} x {steps} steps per skin")
+print(f"{path}: replica 0, {state.rings_per_system} rings, {rounds} x {steps} steps per skin, "
+      f"{'compiled' if compiled else 'eager'}")
 for k, sim in sims.items():
     n = counted[k] * steps
     rate = f"{n * P / wall[k]:.3e}" if n else "n/a"
