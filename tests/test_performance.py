@@ -189,8 +189,9 @@ def test_compiled_record_energies_are_one_graph():
 def test_adaptive_skin_rule_follows_the_measured_list_life():
     """Every SKIN_WINDOW lists the skin becomes skin (target / mean life)^(1/4), rounded
     to SKIN_QUANTUM, within its range, and only when that moves it by more than the
-    hysteresis (twice as much to reverse its last move)."""
-    from torchrings.neighbors import SKIN_WINDOW, VerletList
+    hysteresis (twice as much to reverse its last move); it changes at most
+    SKIN_CHANGES_MAX times, and its range holds the first skin."""
+    from torchrings.neighbors import SKIN_CHANGES_MAX, SKIN_WINDOW, VerletList
 
     nl = VerletList(cutoff=1.5, skin=1.0, ring_size=10, target_steps=20,
                     skin_range=(0.2, 2.0))
@@ -218,6 +219,20 @@ def test_adaptive_skin_rule_follows_the_measured_list_life():
     assert nl.skin == 1.25
     retire(1)  # 2.64, clipped to the range
     assert nl.skin == 2.0
+    changes = nl.window[3]
+    assert changes == 4  # 1.0 -> 0.5 -> 0.6 -> 1.25 -> 2.0
+    for k in range(20):  # alternate slow and fast windows: the changes are capped
+        retire(10_000 if k % 2 == 0 else 1)
+    assert nl.window[3] == SKIN_CHANGES_MAX
+    capped = nl.skin
+    retire(10_000)
+    assert nl.skin == capped
+    wide = VerletList(cutoff=1.5, skin=3.0, ring_size=10, target_steps=20,
+                      skin_range=(0.2, 2.0))
+    for _ in range(SKIN_WINDOW):  # lists that die fast: grow, never clip down to 2.0
+        wide.age = 1
+        wide._adapt_skin()
+    assert wide.skin == 3.0 and wide.skin_range == (0.2, 3.0)
     fixed = VerletList(cutoff=1.5, skin=1.0, ring_size=10)
     for _ in range(3 * SKIN_WINDOW):
         fixed.age = 500

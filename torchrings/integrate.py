@@ -55,6 +55,7 @@ def compiled_step() -> Callable:
 
     Every :class:`Simulation` shares it, so a resumed or a second simulation of the same
     shapes (particles, step-table capacity, dtype, device) reuses the compiled code;
-    a new capacity compiles once more (capacities only grow, with headroom).
+    a new capacity compiles once more (capacities only grow, with headroom, while the skin
+    stays; an adaptive skin changes it a bounded number of times).
     """
     return compiled("step", fused_step)

@@ -37,6 +37,9 @@ SPEED_MARGIN = 1.5
 SKIN_WINDOW = 8
 SKIN_QUANTUM = 0.05
 SKIN_HYSTERESIS = 0.10
+#: Changes of the adaptive skin allowed per simulation (each one compiles the step for its
+#: new table; this bounds them, well below ``compile_options.RECOMPILE_LIMIT``).
+SKIN_CHANGES_MAX = 12
 
 
 def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
@@ -312,7 +315,7 @@ class VerletList:
     (``T`` grows as the skin) or diffusively (as its square). The choice depends on the
     trajectory only, never on timings, so a run stays deterministic; the rebuild
     criterion is the same (``skin/2`` of the list in use), so no pair is missed at any
-    skin.
+    skin. After :data:`SKIN_CHANGES_MAX` changes the skin stays where it is.
 
     Attributes:
         cutoff: interaction range (``max(sigma, l_adh, l_Lambda)``).
@@ -334,9 +337,9 @@ class VerletList:
             motion since the last check (0-d tensors on the device), or None.
         target_steps, skin_range: the adaptive skin's target list life in steps (0: the
             skin is fixed) and its bounds.
-        age: steps taken with the current list; window: ``[steps, lists, last]``: the
-            steps and lists retired since the skin was last reconsidered, and the sign of
-            its last move (0: none yet).
+        age: steps taken with the current list; window: ``[steps, lists, last,
+            changes]``: the steps and lists retired since the skin was last reconsidered,
+            the sign of its last move (0: none yet) and the number of changes so far.
     """
 
     def __init__(self, cutoff: float, skin: float, ring_size: int, capacity: int = 0,
@@ -372,9 +375,11 @@ class VerletList:
         self.dmax2: torch.Tensor | None = None
         self.vmax2: torch.Tensor | None = None
         self.target_steps = int(target_steps)
-        self.skin_range = (float(skin_range[0]), float(skin_range[1]))
+        # the range holds the first skin, so that a move to grow never shrinks it
+        self.skin_range = (min(float(skin_range[0]), self.skin),
+                           max(float(skin_range[1]), self.skin))
         self.age = 0
-        self.window = [0, 0, 0]
+        self.window = [0, 0, 0, 0]
 
     def __repr__(self) -> str:
         return (f"VerletList(cutoff={self.cutoff}, skin={self.skin}, ring_size="
@@ -460,15 +465,15 @@ class VerletList:
         """Before a rebuild that the policy asked for: retire the current list into the
         window and, every :data:`SKIN_WINDOW` lists, choose the skin of the next ones
         (see the class docstring)."""
-        if not self.target_steps:
+        if not self.target_steps or self.window[3] >= SKIN_CHANGES_MAX:
             return
         self.window[0] += self.age
         self.window[1] += 1
         if self.window[1] < SKIN_WINDOW:
             return
         life = self.window[0] / self.window[1]
+        self.window[:2] = [0, 0]
         last = self.window[2]
-        self.window = [0, 0, last]
         lo, hi = self.skin_range
         factor = (self.target_steps / max(life, 1.0)) ** 0.25
         move = 1 if factor > 1.0 else -1
@@ -479,6 +484,7 @@ class VerletList:
         if want != self.skin:
             self.skin = want
             self.window[2] = move
+            self.window[3] += 1
 
     def is_built_for(self, positions: torch.Tensor) -> bool:
         """True when the list was built, for positions of this shape."""

@@ -77,14 +77,18 @@ class Simulation:
             did anyway a ``RuntimeError`` is raised (never a silently missed pair). The
             skin must cover several steps of motion for this to pay.
         compile: run the step through ``torch.compile`` (static shapes: one compile per
-            step-table capacity, which only grows; the compiled function is shared by
+            step-table capacity, which only grows while the skin stays (an adaptive skin
+            changes it at most ``SKIN_CHANGES_MAX`` times); the compiled function is shared by
             every simulation of the process, so a resumed run does not compile again).
         skin_steps: 0 (default) keeps the skin fixed; ``k > 0`` adapts it to the
             measured motion so that a list lasts about ``k`` steps
             (:class:`~torchrings.neighbors.VerletList`; ``skin`` is then the first
             list's). A changed skin chooses the table's capacity afresh (one more compile
-            of the step per new shape). Settled, slowly coarsening states then run with a
-            thinner list: benchmarks/RESULTS.md, "Adaptive skin".
+            of the step per new shape; at most
+            :data:`~torchrings.neighbors.SKIN_CHANGES_MAX` changes). Settled, slowly
+            coarsening states then run with a thinner list: benchmarks/RESULTS.md,
+            "Adaptive skin". Switched off on a resumed run, the skin stays where it had
+            adapted to.
     """
 
     def __init__(self, params: ModelParams | Sequence[ModelParams], state: RingState,
@@ -347,4 +351,5 @@ class Simulation:
         nl.n_builds = int(nb["n_builds"])
         nl.n_grows = int(nb["n_grows"])
         nl.age = int(nb.get("age", 0))
-        nl.window = [int(v) for v in nb.get("skin_window", [0, 0, 0])]
+        window = [int(v) for v in nb.get("skin_window", [])]
+        nl.window = window + [0] * (4 - len(window))  # older checkpoints: fewer fields
