@@ -186,13 +186,20 @@ def test_compiled_record_energies_are_one_graph():
     assert (explained.graph_count, explained.graph_break_count) == (1, 0)
 
 
-def test_adaptive_skin_rule_follows_the_measured_list_life():
+def test_adaptive_skin_rule_follows_the_measured_list_life(monkeypatch):
     """Every SKIN_WINDOW lists the skin becomes skin (target / mean life)^(1/4), rounded
     to SKIN_QUANTUM, within its range, and only when that moves it by more than the
     hysteresis (twice as much to reverse its last move); it changes at most
     SKIN_CHANGES_MAX times, and its range holds the first skin."""
+    from torchrings import neighbors
     from torchrings.neighbors import SKIN_CHANGES_MAX, SKIN_WINDOW, VerletList
 
+    early = VerletList(cutoff=1.5, skin=1.0, ring_size=10, target_steps=20)
+    for _ in range(4 * SKIN_WINDOW):  # lists of 40 steps: the window is too short in steps
+        early.age = 40
+        early._adapt_skin()
+    assert 4 * SKIN_WINDOW * 40 < neighbors.SKIN_WINDOW_STEPS and early.skin == 1.0
+    monkeypatch.setattr(neighbors, "SKIN_WINDOW_STEPS", 0)  # the rule by lists alone
     nl = VerletList(cutoff=1.5, skin=1.0, ring_size=10, target_steps=20,
                     skin_range=(0.2, 2.0))
 
@@ -242,12 +249,15 @@ def test_adaptive_skin_rule_follows_the_measured_list_life():
         VerletList(cutoff=1.5, skin=1.0, ring_size=10, target_steps=-1)
 
 
-def test_adaptive_skin_shrinks_keeps_every_pair_and_resumes_bitwise():
+def test_adaptive_skin_shrinks_keeps_every_pair_and_resumes_bitwise(monkeypatch):
     """A slow system (Pe = 0.05) with ``skin_steps``: the skin shrinks from 1.0, the
     table is chosen afresh for it (K0 shrinks), every pair within the interaction range
     stays in the step's table through the changes (the forces equal those of a fresh
     search at every step checked), and a checkpoint taken after a change resumes bit
     for bit, the skin's window included."""
+    from torchrings import neighbors
+
+    monkeypatch.setattr(neighbors, "SKIN_WINDOW_STEPS", 100)  # a short run adapts
     p = ModelParams(N=40, Lambda=10.0, Pe=0.05)
     s = tr.init_state(p, seed=2)
     a = _sim(p, s, seed=5, skin=1.0, skin_steps=10)

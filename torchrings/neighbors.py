@@ -37,6 +37,10 @@ SPEED_MARGIN = 1.5
 SKIN_WINDOW = 8
 SKIN_QUANTUM = 0.05
 SKIN_HYSTERESIS = 0.10
+#: Steps a window must also span before the skin is reconsidered: a change compiles the
+#: step for its new table (a minute or more on a CPU), which the thinner list repays only
+#: over thousands of steps, and the fast-relaxing start of a run must not spend changes.
+SKIN_WINDOW_STEPS = 5000
 #: Changes of the adaptive skin allowed per simulation (each one compiles the step for its
 #: new table; this bounds them, well below ``compile_options.RECOMPILE_LIMIT``).
 SKIN_CHANGES_MAX = 12
@@ -306,7 +310,8 @@ class VerletList:
     no particle leaves ``skin/2`` unnoticed, and if one did anyway a ``RuntimeError`` is
     raised (never a silently missed pair).
 
-    The skin may adapt (``target_steps > 0``): every :data:`SKIN_WINDOW` lists the mean
+    The skin may adapt (``target_steps > 0``): every :data:`SKIN_WINDOW` lists (and at
+    least :data:`SKIN_WINDOW_STEPS` steps) the mean
     number of steps a list lasted, ``T``, is compared with ``target_steps`` and the skin
     for the next lists becomes ``skin (target_steps / T)^(1/4)`` (rounded to
     :data:`SKIN_QUANTUM`, kept within ``skin_range``, changed only when it moves by more
@@ -463,13 +468,14 @@ class VerletList:
 
     def _adapt_skin(self) -> None:
         """Before a rebuild that the policy asked for: retire the current list into the
-        window and, every :data:`SKIN_WINDOW` lists, choose the skin of the next ones
-        (see the class docstring)."""
+        window and, once the window holds :data:`SKIN_WINDOW` lists and
+        :data:`SKIN_WINDOW_STEPS` steps, choose the skin of the next ones (see the class
+        docstring)."""
         if not self.target_steps or self.window[3] >= SKIN_CHANGES_MAX:
             return
         self.window[0] += self.age
         self.window[1] += 1
-        if self.window[1] < SKIN_WINDOW:
+        if self.window[1] < SKIN_WINDOW or self.window[0] < SKIN_WINDOW_STEPS:
             return
         life = self.window[0] / self.window[1]
         self.window[:2] = [0, 0]
