@@ -28,6 +28,7 @@ summary: true
 compile: true
 threads: 1
 skin: 1.0
+skin_steps: 20
 check_every: 1
 out: experiments/campaign/fig3
 'N': 500

@@ -1,0 +1,13 @@
+- +experiment=fig4_ratio
+- f=0.5
+- N=1000
+- replicas=2
+- t_max=6000
+- compile=true
+- threads=1
+- checkpoint_every=100
+- frame_every=250
+- snapshot_every=1000
+- keep_checkpoints=1
+- progress_every=60
+- out=experiments/campaign/fig4
