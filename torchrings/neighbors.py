@@ -44,6 +44,8 @@ SKIN_WINDOW_STEPS = 5000
 #: Changes of the adaptive skin allowed per simulation (each one compiles the step for its
 #: new table; this bounds them, well below ``compile_options.RECOMPILE_LIMIT``).
 SKIN_CHANGES_MAX = 12
+#: Default bounds of the adaptive skin, in units of sigma (the simulation scales them).
+SKIN_RANGE = (0.2, 2.0)
 
 
 def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
@@ -349,7 +351,7 @@ class VerletList:
 
     def __init__(self, cutoff: float, skin: float, ring_size: int, capacity: int = 0,
                  growth: float = 1.25, check_every: int = 1, target_steps: int = 0,
-                 skin_range: tuple[float, float] = (0.2, 2.0)) -> None:
+                 skin_range: tuple[float, float] = SKIN_RANGE) -> None:
         if not skin > 0:
             raise ValueError(f"skin = {skin} is invalid: allowed range is skin > 0")
         if check_every < 1:

@@ -19,7 +19,7 @@ from .forces import (
 )
 from .integrate import compiled_step, fused_step
 from .kernels import EAGER_BLOCK, step_constants
-from .neighbors import SPEED_MARGIN, VerletList  # noqa: F401  (SPEED_MARGIN: was here)
+from .neighbors import SKIN_RANGE, SPEED_MARGIN, VerletList  # noqa: F401  (SPEED_MARGIN: was here)
 from .params import ModelParams
 from .state import RingState
 from .step_table import StepPairs, compiled_step_pairs, step_pairs
@@ -35,8 +35,6 @@ DEFAULT_SKIN = 1.0
 #: 0.17 sigma a step at dt = 0.01: benchmarks/RESULTS.md); a step beyond it has already
 #: invalidated the Verlet list, so the run is stopped (:class:`Divergence`).
 MAX_STEP_MOTION = 1.0
-#: Bounds of the adaptive skin (``skin_steps > 0``), in sigma.
-SKIN_RANGE = (0.2, 2.0)
 
 
 class Divergence(RuntimeError):
