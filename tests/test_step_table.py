@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import torchrings as tr
-from torchrings import ModelParams
+from torchrings import ModelParams, compile_options
 from torchrings.neighbors import VerletList, cell_runs
 from torchrings.step_table import (
     _popcount,
@@ -165,3 +165,44 @@ def test_compiled_build_on_cuda_equals_cpu_eager_build():
     assert got.capacity == want.capacity
     for x, y in zip(got.tensors(), want.tensors(), strict=True):
         assert torch.equal(x.cpu(), y)
+
+
+def _other_vector_widths() -> list[int | None]:
+    """Vector widths of this CPU's ISAs other than the one inductor picks by default (the
+    rest of the suite compiles the table passes for that one)."""
+    try:
+        from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+        default = str(pick_vec_isa())
+    except ImportError:  # pragma: no cover
+        return [None]
+    return [b for isa, b in compile_options.vector_isas().items() if isa != default] or [None]
+
+
+@pytest.mark.parametrize("bits", _other_vector_widths())
+def test_compiled_build_and_step_equal_eager_at_every_vector_width(bits):
+    """Every other C++ vector width inductor may pick on some CPU (AVX2 on most laptops,
+    AVX-512 on servers): the compiled table equals the eager one bit for bit (also with a
+    tiny main part, so that the overflow fill does most of the work, and with int64
+    words), and compiled float32 steps follow the eager ones. Under AVX2 the overflow fill
+    once took the wrong bit in every slot (a ``torch.where`` that inductor miscompiled),
+    which a machine's default width alone did not show."""
+    if bits is None:
+        pytest.skip("no other C++ vector ISA on this CPU")
+    p = ModelParams(N=120, Lambda=10.0)
+    eq = tr.Simulation(p, tr.init_state(p, seed=4), seed=4)
+    eq.run(60)
+    s = eq.state
+    p40 = ModelParams(N=40)
+    dense = _scaled(tr.init_state(p40, seed=2), 0.45)
+    with compile_options.forced_vector_bits(bits):
+        want, nl = _eager(s, p)
+        assert nl.counts.max() > want.capacity[0]  # the overflow part is used
+        _assert_same(_compiled(s, p), want)
+        _assert_same(_compiled(s, p, (2, 4, 16)), _eager(s, p, (2, 4, 16))[0])
+        _assert_same(_compiled(dense, p40), _eager(dense, p40)[0])
+        a = tr.Simulation(p, s, seed=7, compile=True)
+        b = tr.Simulation(p, s, seed=7)
+        a.run(5)
+        b.run(5)
+        assert torch.allclose(a.state.positions, b.state.positions, rtol=0, atol=2e-5)

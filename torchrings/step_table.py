@@ -337,7 +337,10 @@ def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: in
     top = word_bits(w.dtype)
     for step in (32, 16, 8, 4, 2, 1)[(1 if top < 32 else 0):]:
         t = (m + step).clamp(max=top)  # largest m with popcount(wk below bit m) <= kk
-        m = torch.where(_popcount(wk & ((1 << t) - 1)) <= kk, t, m)
+        # an arithmetic select, not torch.where: inductor's AVX2 code for a where whose
+        # condition holds a shift by a vector always took ``t`` (torch 2.13; see
+        # tests/test_step_table.py::test_compiled_build_and_step_equal_eager_at_every_vector_width)
+        m = m + (_popcount(wk & ((1 << t) - 1)) <= kk).to(m.dtype) * (t - m)
     tj = tagged[torch.where(found, st.gather(0, run) + m.to(torch.int32), 0)]
     j = tj & TAG_MASK
     other = (j < ring_first) | (j >= ring_first + n)
