@@ -29,11 +29,12 @@ def test_step_force_equals_public_forces_with_overflow():
     sim.rebuild_neighbors()
     want = tr.forces(s, p)
     nl = sim.nlist
-    for cap in (None, (1, 1, 16)):
+    for cap in (None, (1, 1, 16), (1, 2, 16, 1, 16)):  # one and two overflow levels
         sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
                         p.n, s.types, p.sigma + nl.skin, cap, adapt=False)
         if cap is not None:
             assert sp.capacity[0] == 1 and sp.capacity[2] > 16  # overflow really used
+            assert len(sp.levels) == (len(cap) - 1) // 2 and sp.capacity[-1] > 16
         for block in (0, 7, 256):
             arg = sp.tensors() if block == 0 else sp.prepare_eager(block, p.eps_adh, s.dtype)
             got = step_force(s.positions, arg, sim._lam_rows, sim._k)
@@ -65,6 +66,37 @@ def _roundtrip(d) -> io.BytesIO:
     torch.save(d, buf)
     buf.seek(0)
     return buf
+
+
+def test_checkpoint_keeps_the_table_layout_and_an_older_one_chooses_it_afresh():
+    """A checkpoint resumes with its step table (same capacity, same slots: bit for bit);
+    one written before the two-level table (no ``step_table`` version, a one-level
+    capacity) has its layout chosen afresh, as a fresh run would."""
+    from torchrings.step_table import choose_capacity
+
+    p = ModelParams(N=60, Lambda=10.0)
+    sim = _sim(p, tr.init_state(p, seed=3), seed=3)
+    sim.run(40)
+    d = sim.state_dict()
+    assert d["neighbours"]["step_table"] == 2
+    a = _sim(p, tr.init_state(p, seed=0), seed=0)
+    a.load_state_dict(torch.load(_roundtrip(d), weights_only=True))
+    assert a.step_pairs.capacity == sim.step_pairs.capacity
+    for x, y in zip(a.step_pairs.tensors(), sim.step_pairs.tensors(), strict=True):
+        assert torch.equal(x, y)
+    P = sim.state.positions.shape[0] * p.n
+    counts = (sim.step_pairs.pair_data().table < P).sum(1)
+    fresh = choose_capacity(counts, None)
+    wider = list(sim.step_pairs.capacity)
+    wider[-1] += 64  # more overflow columns than needed: a layout the build keeps ...
+    d["neighbours"]["step_capacity"] = wider
+    c = _sim(p, tr.init_state(p, seed=0), seed=0)
+    c.load_state_dict(torch.load(_roundtrip(d), weights_only=True))
+    assert list(c.step_pairs.capacity) == wider
+    del d["neighbours"]["step_table"]  # ... unless the checkpoint predates the version
+    b = _sim(p, tr.init_state(p, seed=0), seed=0)
+    b.load_state_dict(torch.load(_roundtrip(d), weights_only=True))
+    assert b.step_pairs.capacity == fresh != tuple(wider)
 
 
 def test_batched_replicas_equal_single_runs_per_replica_params():

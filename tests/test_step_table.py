@@ -10,8 +10,11 @@ import torchrings as tr
 from torchrings import ModelParams, compile_options
 from torchrings.neighbors import VerletList, cell_runs
 from torchrings.step_table import (
+    INDEX_MASK,
     _popcount,
+    choose_capacity,
     compiled_step_pairs,
+    level_shapes,
     run_length,
     step_pairs,
     word_dtype,
@@ -24,14 +27,17 @@ def _eager(state, params, capacity=None):
     nl = VerletList(cutoff=params.cutoff, skin=SKIN, ring_size=params.n)
     nl.build(state.positions, state.system, state.n_systems)
     sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
-                    params.n, state.types, params.sigma + SKIN, capacity)
+                    params.n, state.types, params.sigma + SKIN, capacity,
+                    adapt=capacity is None)
     return sp, nl
 
 
 def _compiled(state, params, capacity=None):
+    """The compiled build; a given ``capacity`` keeps its layout (``adapt=False``)."""
     nl = VerletList(cutoff=params.cutoff, skin=SKIN, ring_size=params.n)
     return compiled_step_pairs(state.positions, state.system, state.n_systems, state.types,
-                               nl.radius, params.sigma + SKIN, capacity, nl.placement_margin)
+                               nl.radius, params.sigma + SKIN, capacity, nl.placement_margin,
+                               adapt=capacity is None)
 
 
 def _assert_same(a, b):
@@ -67,7 +73,37 @@ def test_equals_eager_build_on_a_running_dense_system():
     want, nl = _eager(s, p)
     assert nl.counts.max() > want.capacity[0]  # the overflow part is used
     _assert_same(_compiled(s, p), want)
-    _assert_same(_compiled(s, p, (2, 4, 16)), _eager(s, p, (2, 4, 16))[0])
+    for forced in ((2, 4, 16), (2, 2, 16, 3, 16)):  # one level, two levels
+        tiny = _eager(s, p, forced)[0]
+        assert tiny.capacity[0] == 2 and len(tiny.levels) == (len(forced) - 1) // 2
+        assert int(((tiny.levels[-1].table & INDEX_MASK) < tiny.main.shape[1]).sum()) > 0
+        _assert_same(_compiled(s, p, forced), tiny)
+
+
+def test_choose_capacity_splits_a_long_tail_into_two_levels():
+    """A settled N = 10^4 state's neighbour counts (most 5-10, a tail to 19): two
+    overflow levels with fewer slots than one; the layout stays while its cost is near
+    the best; a longer tail widens only the last level; a narrow histogram keeps one."""
+    hist = [85, 66, 302, 1108, 3765, 8191, 15214, 22077, 17474, 13602, 7922, 4168, 2747,
+            1792, 916, 403, 108, 42, 13, 5]
+    counts = torch.repeat_interleave(torch.arange(len(hist)), torch.tensor(hist))
+
+    def slots(cap):
+        return cap[0] * counts.numel() + sum(K * Q for _, K, Q in level_shapes(cap))
+
+    one = choose_capacity(counts, None, max_levels=1)
+    two = choose_capacity(counts, None)
+    assert one == (10, 14, 15296)  # K1 = 1.5 (19 - 10), Q = 1.5 x 10194 rounded to 16
+    assert len(two) == 5 and slots(two) < 0.9 * slots(one)
+    (s1, K1, Q1), (s2, K2, Q2) = level_shapes(two)
+    assert s1 == two[0] and s2 == s1 + K1 and s2 + K2 >= 19  # every neighbour has a slot
+    assert Q1 >= int((counts > s1).sum()) and Q2 >= int((counts > s2).sum())
+    assert choose_capacity(counts, two) == two
+    assert choose_capacity(counts, one) == one  # within RELAYOUT of the best: kept
+    longer = torch.cat([counts, torch.full((50,), 25)])
+    grown = choose_capacity(longer, two)
+    assert grown[:3] == two[:3] and grown[4] == two[4] and grown[3] >= 25 - s2
+    assert choose_capacity(torch.tensor([7] * 5000 + [8] * 5000), None) == (8, 2, 16)
 
 
 def test_equals_eager_build_for_replicas_and_wide_words():

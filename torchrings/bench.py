@@ -212,8 +212,8 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     best = min(segments, key=lambda s: s["seconds"])
     peak = _rss_mib()  # before the statistics below (which may search the public list)
     sp = sim.step_pairs
-    listed = float(((sp.main & INDEX_MASK) < P).sum()
-                   + ((sp.ov & INDEX_MASK) < P).sum()) / P  # the step table's neighbours
+    listed = float(sum(((t & INDEX_MASK) < P).sum()  # the step table's neighbours
+                       for t in (sp.main, *(level.table for level in sp.levels)))) / P
     out = dict(cfg)
     out.pop("state", None)
     out.update({

@@ -97,8 +97,8 @@ def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: StepConst
     xy = torch.stack([xs, ys])  # (2, P+1)
     res = []
     for a, b, idx, adh, other, type1 in sp.blocks:
-        if a is None:
-            own = xy.index_select(1, sp.ov_rows)
+        if a is None:  # overflow level b
+            own = xy.index_select(1, sp.levels[b].rows)
             m = own.shape[1]
         else:
             own = xy[:, a:b]
@@ -114,15 +114,16 @@ def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: StepConst
         f = g.mul_(coef).sum(1)  # (2, m)
         res.append((f, other.view(kk, m).mul(contact).sum(0),
                     type1.view(kk, m).mul(contact).sum(0)))
-    ov = res.pop()
+    levels = res[len(res) - len(sp.levels):]
+    res = res[:len(res) - len(sp.levels)]
     f = torch.cat([r[0] for r in res], dim=1) if len(res) > 1 else res[0][0]
     na = torch.cat([r[1] for r in res]) if len(res) > 1 else res[0][1]
     n1 = torch.cat([r[2] for r in res]) if len(res) > 1 else res[0][2]
-    zero = f.new_zeros(2, 1)
-    f = f + torch.cat([ov[0], zero], dim=1).index_select(1, sp.ov_slot)
-    z1 = na.new_zeros(1)
-    na = na + torch.cat([ov[1], z1]).index_select(0, sp.ov_slot)
-    n1 = n1 + torch.cat([ov[2], z1]).index_select(0, sp.ov_slot)
+    zero, z1 = f.new_zeros(2, 1), na.new_zeros(1)
+    for (lf, lna, ln1), level in zip(levels, sp.levels, strict=True):
+        f = f + torch.cat([lf, zero], dim=1).index_select(1, level.slot)
+        na = na + torch.cat([lna, z1]).index_select(0, level.slot)
+        n1 = n1 + torch.cat([ln1, z1]).index_select(0, level.slot)
     return f[0], f[1], n1, na
 
 
@@ -154,15 +155,16 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     xs, ys = xb[n:], yb[n:]  # (P + 1 + n,): particle i at i, the sentinel at P
     if isinstance(sp, StepPairs):  # eager: blocks of particles, then the overflow columns
         fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
-    else:  # all at once (the form for torch.compile)
-        main, ov, ov_rows, ov_slot = sp
-        fx, fy, n1, na = pair_block(xs, ys, xs[:P], ys[:P], main, k)
-        ox, oy, o1, oa = pair_block(xs, ys, _take(xs, ov_rows), _take(ys, ov_rows), ov, k)
-        zero = ox.new_zeros(1)
-        fx = fx + _take(torch.cat([ox, zero]), ov_slot)
-        fy = fy + _take(torch.cat([oy, zero]), ov_slot)
-        n1 = n1 + _take(torch.cat([o1, zero]), ov_slot)
-        na = na + _take(torch.cat([oa, zero]), ov_slot)
+    else:  # all at once (the form for torch.compile): main, then the overflow levels
+        fx, fy, n1, na = pair_block(xs, ys, xs[:P], ys[:P], sp[0], k)
+        zero = fx.new_zeros(1)
+        for i in range(1, len(sp), 3):
+            table, rows, slot = sp[i:i + 3]
+            ox, oy, o1, oa = pair_block(xs, ys, _take(xs, rows), _take(ys, rows), table, k)
+            fx = fx + _take(torch.cat([ox, zero]), slot)
+            fy = fy + _take(torch.cat([oy, zero]), slot)
+            n1 = n1 + _take(torch.cat([o1, zero]), slot)
+            na = na + _take(torch.cat([oa, zero]), slot)
     fx, fy, n1, na = fx.view(R, n), fy.view(R, n), n1.view(R, n), na.view(R, n)
 
     def shifted(plane: torch.Tensor, offset: int) -> torch.Tensor:  # plane[i + offset]

@@ -42,15 +42,18 @@ class Divergence(RuntimeError):
     :data:`MAX_STEP_MOTION` sigma in one step (the message names the step and dt)."""
 
 
+#: Layout version of the step table in checkpoints: 2 = up to two overflow levels
+#: (:func:`torchrings.step_table.choose_capacity`); older checkpoints choose it afresh.
+STEP_TABLE_VERSION = 2
+
+
 def _table_energy_terms(x: torch.Tensor, table: tuple[torch.Tensor, ...], c: Coefficients,
                         types: torch.Tensor, system: torch.Tensor
                         ) -> dict[str, torch.Tensor]:
     """:func:`compute_energy_terms` on the pairs of a :class:`StepPairs` given by its
     :meth:`StepPairs.tensors`: the compiled record's energies, in one graph with
     :meth:`StepPairs.pair_data`."""
-    main, ov, ov_rows, ov_slot = table
-    capacity = (main.shape[0], ov.shape[0], ov.shape[1])
-    pairs = StepPairs(main, ov, ov_rows, ov_slot, capacity).pair_data()
+    pairs = StepPairs.from_tensors(table).pair_data()
     return compute_energy_terms(x, pairs, c, types, system)
 
 
@@ -298,6 +301,7 @@ class Simulation:
             "neighbours": {"skin": nl.skin, "check_every": self.check_every,
                            "step_capacity": (list(self._step_capacity)
                                              if self._step_capacity is not None else None),
+                           "step_table": STEP_TABLE_VERSION,
                            **nl.bookkeeping()},
             "list_positions": nl.reference.detach().cpu().clone() if listed else None,
             "interval_max": [None if v is None else float(v) for v in (nl.dmax2, nl.vmax2)],
@@ -311,6 +315,9 @@ class Simulation:
 
         Checkpoints written before ``list_positions`` was kept (their save rebuilt the
         list) rebuild it from the saved positions, which is what their run did.
+        Checkpoints written before the step table had two overflow levels
+        (:data:`STEP_TABLE_VERSION`) choose its layout afresh: they continue as the same
+        physics, equal to rounding, not bit for bit.
         """
         st = RingState.from_state_dict(d["state"])
         if st.positions.shape != self.state.positions.shape:
@@ -330,6 +337,8 @@ class Simulation:
         nl.next_check = int(d.get("next_check", 1))
         nl.speed = float(d.get("speed", 0.0))
         cap = nb.get("step_capacity")
+        if nb.get("step_table", 1) < STEP_TABLE_VERSION:
+            cap = None  # a table of one overflow level: its layout is chosen afresh, once
         self._step_capacity = tuple(int(v) for v in cap) if cap is not None else None
         self._table_skin = nl.skin
         listed = d.get("list_positions", "legacy")

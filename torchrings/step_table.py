@@ -22,20 +22,21 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
    run) and keeps a candidate when it is within the list radius, not the point itself,
    not a bonded neighbour, and (same ring only) within ``sigma + skin``; the keep flags of
    each run are packed as the bits of an integer word. The per-particle counts choose the
-   capacities ``(K0, K1, Q)`` (:func:`choose_capacity`) on the host.
+   capacities (:func:`choose_capacity`) on the host.
 3. The main part ``(K0, P)`` is filled row by row: :func:`_pop_lowest`, one compiled
    pointwise pass over the particles called ``K0`` times, takes each particle's lowest
    remaining set bit (its next neighbour in run order, the order in which
    :func:`neighbor_pairs` lists the pairs), writes its packed slot and clears the bit.
-   The few overflow columns ``(K1, Q)`` are filled by :func:`_fill_pass`, which finds
-   each slot's ``k``-th set bit directly (binary lifting), so that the ``K0`` bits
-   before them need not be popped. Gathers only: no scatter, no compaction.
+   The few overflow columns of each level (``(K, Q)``) are filled by
+   :func:`_fill_pass`, which finds each slot's ``k``-th set bit directly (binary
+   lifting), so that the bits before them need not be popped. Gathers only: no
+   scatter, no compaction.
 
 Only the rebuild syncs with the host (``L`` and the capacities are chosen there), as the
 eager build does. The compiled passes are shared per process; the count pass compiles
 once per ``(P, L)``, the stencil runs and the row pass once per ``P`` and the overflow
-fill once per ``(Q, K1)``. ``L`` is
-rounded up so that it rarely changes, and the capacities only grow.
+fill once per level shape. ``L`` is rounded up so that it rarely changes, and the
+capacities only grow while the table's layout stays (:func:`choose_capacity`).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -75,42 +77,70 @@ def unpack_slots(pk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     return pk & INDEX_MASK, code > 0, code == CODE_TYPE1
 
 
+class OverflowLevel(NamedTuple):
+    """One overflow level of :class:`StepPairs`: the slots ``start .. start + K - 1`` (in
+    a particle's neighbour order) of the particles with more than ``start`` neighbours,
+    one column each.
+
+    Attributes:
+        table: ``(K, Q)`` packed slots.
+        rows: ``(Q,)`` int64 particle of each column (``P`` = unused).
+        slot: ``(P,)`` int64 column of each particle (``Q`` = none).
+    """
+
+    table: torch.Tensor
+    rows: torch.Tensor
+    slot: torch.Tensor
+
+
 @dataclass
 class StepPairs:
-    """The neighbour table of the step: narrow, transposed, split into main and overflow.
+    """The neighbour table of the step: narrow, transposed, split into a main part and
+    overflow levels.
 
     Derived from the Verlet list at every build. Same-ring pairs farther apart than
     ``sigma + skin`` are dropped (only the core term, ``r <= sigma``, acts within a ring),
     and each particle's first ``K0`` neighbours sit in ``main[:, p]`` (a ``(K0, P)``
-    table, column = particle, so that the step vectorises over particles); the few
-    particles with more have their remaining neighbours in one column of ``ov``
-    (``(K1, Q)``), added back through the gather ``ov_slot``. Every force is still a sum
-    over one particle's own slots: gather only, deterministic. A slot packs the
+    table, column = particle, so that the step vectorises over particles). The few
+    particles with more have their next ``K1`` neighbours in one column of the first
+    :class:`OverflowLevel` (``(K1, Q1)``), and, when there are two levels, the fewer
+    still with more than ``K0 + K1`` their remaining ones in a column of the second
+    (``(K2, Q2)``): most overflow columns hold one to three neighbours, and a single
+    level would pad every one of them to the longest. Each level is added back through
+    its gather ``slot``. Every force is still a sum over one particle's own slots
+    (main, then the levels in order): gather only, deterministic. A slot packs the
     neighbour index and its code (:data:`CODE_SAME`, :data:`CODE_TYPE2`,
     :data:`CODE_TYPE1`) as ``index | code << INDEX_BITS`` in an int32; unused slots hold
     the sentinel ``P`` (code 0). Shapes are capacities that only grow.
 
     Attributes:
         main: ``(K0, P)`` packed slots.
-        ov: ``(K1, Q)`` packed slots of the overflow columns.
-        ov_rows: ``(Q,)`` int64 particle of each overflow column (``P`` = unused).
-        ov_slot: ``(P,)`` int64 overflow column of each particle (``Q`` = none).
-        capacity: ``(K0, K1, Q)``.
+        levels: the overflow levels (one or two).
+        capacity: ``(K0, K1, Q1)`` or ``(K0, K1, Q1, K2, Q2)``.
         blocks: the eager step's per-block arrays (:meth:`prepare_eager`), or None.
     """
 
     main: torch.Tensor
-    ov: torch.Tensor
-    ov_rows: torch.Tensor
-    ov_slot: torch.Tensor
-    capacity: tuple[int, int, int]
+    levels: tuple[OverflowLevel, ...]
+    capacity: tuple[int, ...]
     blocks: list | None = None
 
     def tensors(self) -> tuple[torch.Tensor, ...]:
-        return (self.main, self.ov, self.ov_rows, self.ov_slot)
+        """``(main, table1, rows1, slot1[, table2, rows2, slot2])``: the form the compiled
+        step takes (:meth:`from_tensors` reads it back)."""
+        return (self.main,) + tuple(t for level in self.levels for t in level)
+
+    @classmethod
+    def from_tensors(cls, tensors: tuple[torch.Tensor, ...]) -> StepPairs:
+        """The :class:`StepPairs` of :meth:`tensors` (capacity from the shapes)."""
+        main, rest = tensors[0], tensors[1:]
+        levels = tuple(OverflowLevel(*rest[i:i + 3]) for i in range(0, len(rest), 3))
+        capacity = (main.shape[0],) + tuple(d for lv in levels for d in lv.table.shape)
+        return cls(main, levels, capacity)
 
     def pair_data(self) -> PairData:
-        """The same pairs as a padded ``(P, K0 + K1)`` :class:`PairData` (gathers only).
+        """The same pairs as a padded ``(P, K0 + K1 [+ K2])`` :class:`PairData` (gathers
+        only).
 
         It holds every pair a force or energy term of MODEL.md can see (other-ring pairs
         within the list radius, same-ring non-bonded pairs within ``sigma + skin``), so
@@ -118,16 +148,18 @@ class StepPairs:
         Verlet list, at a fraction of the cost of searching that list.
         """
         P = self.main.shape[1]
-        K1 = self.ov.shape[0]
-        none = self.ov.new_full((K1, 1), P)
-        extra = torch.cat([self.ov, none], 1).index_select(1, self.ov_slot)  # (K1, P)
-        idx, other, type1 = unpack_slots(torch.cat([self.main, extra], 0).T.contiguous())
+        parts = [self.main]
+        for table, _, slot in self.levels:
+            none = table.new_full((table.shape[0], 1), P)
+            parts.append(torch.cat([table, none], 1).index_select(1, slot))  # (K, P)
+        idx, other, type1 = unpack_slots(torch.cat(parts, 0).T.contiguous())
         return PairData(table=idx.to(torch.int64), other=other, nbr_type1=type1)
 
     def prepare_eager(self, block: int, eps_adh: float, dtype: torch.dtype) -> StepPairs:
         """Per-block contiguous arrays for the eager step: ``(start, stop, idx, adh, other,
         type1)`` with the slot flags as floats (``adh = eps_adh`` on other-ring slots);
-        the overflow columns are the last block (``start = None``)."""
+        the overflow levels are the last blocks (``start = None``, ``stop`` = the
+        level)."""
         P = self.main.shape[1]
         out = []
 
@@ -140,7 +172,8 @@ class StepPairs:
         for a in range(0, P, block):
             b = min(a + block, P)
             out.append(pack(self.main[:, a:b], a, b))
-        out.append(pack(self.ov, None, None))
+        for i, level in enumerate(self.levels):
+            out.append(pack(level.table, None, i))
         self.blocks = out
         return self
 
@@ -149,14 +182,35 @@ def _round_up(v: int, m: int) -> int:
     return -(-int(v) // m) * m
 
 
-def choose_capacity(counts: torch.Tensor, old: tuple[int, int, int] | None,
-                    growth: float = 1.5, adapt: bool = True) -> tuple[int, int, int]:
-    """``(K0, K1, Q)`` for per-particle neighbour ``counts``.
+#: Most overflow levels of :class:`StepPairs` (:func:`choose_capacity`).
+MAX_LEVELS = 2
+#: Fixed cost of one overflow level in main-table rows (its add-back gathers over the
+#: particles), for :func:`choose_capacity`.
+LEVEL_COST = 0.5
+#: The table's layout is chosen afresh when the present one costs this much more than
+#: the best for the present counts.
+RELAYOUT = 1.3
 
-    ``K0`` minimises the slots ``K0 P + K1 Q`` of the present counts; it is kept while
-    it stays within 30% of the best (and then only grows), and between changes of
-    ``K0``, ``K1`` and ``Q`` only grow, with headroom: the shapes change a bounded
-    number of times.
+
+def _grow(old: int, need: int, growth: float, multiple: int = 1) -> int:
+    if need <= old:
+        return old
+    return _round_up(max(need, math.ceil(need * growth)), multiple)
+
+
+def choose_capacity(counts: torch.Tensor, old: tuple[int, ...] | None,
+                    growth: float = 1.5, adapt: bool = True,
+                    max_levels: int = MAX_LEVELS) -> tuple[int, ...]:
+    """The capacity of :class:`StepPairs` for per-particle neighbour ``counts``:
+    ``(K0, K1, Q1)`` (one overflow level) or ``(K0, K1, Q1, K2, Q2)`` (two).
+
+    The layout (``K0``, and ``K1`` when there are two levels) minimises the slots
+    ``K0 P + sum K Q`` of the present counts, counting each overflow slot ``growth^2``
+    times (headroom) and each level :data:`LEVEL_COST` rows. It is kept (``adapt=False``:
+    always) while it costs at most :data:`RELAYOUT` times the best; meanwhile the
+    widths and column counts that follow the counts (the last level's ``K``, every
+    ``Q``) only grow, with headroom, so that the shapes change a bounded number of
+    times. An ``old`` of three values is a one-level layout.
     """
     P = counts.shape[0]
     hist = torch.bincount(counts, minlength=1).tolist()
@@ -164,44 +218,71 @@ def choose_capacity(counts: torch.Tensor, old: tuple[int, int, int] | None,
     above = [0] * (kmax + 2)  # above[k]: particles with more than k neighbours
     for k in range(kmax - 1, -1, -1):
         above[k] = above[k + 1] + hist[k + 1]
+    g2 = growth * growth
 
-    def cost(k0: int) -> float:
-        q = above[k0] if k0 <= kmax else 0
-        return k0 * P + growth * growth * max(kmax - k0, 1) * max(q, 16)
+    def q_of(k: int) -> int:
+        return above[k] if k <= kmax else 0
 
-    best = min(range(1, max(kmax, 1) + 1), key=cost)
-    if old is None or (adapt and best > old[0] and cost(old[0]) > 1.3 * cost(best)):
-        K0, K1, Q = best, 0, 0
-    else:
-        K0, K1, Q = old
-    need_k1 = max(kmax - K0, 1)
-    need_q = above[K0] if K0 <= kmax else 0
-    if need_k1 > K1:
-        K1 = max(need_k1, int(math.ceil(need_k1 * growth)))
-    if need_q > Q:
-        Q = _round_up(max(need_q, math.ceil(need_q * growth)), 16)
-    return K0, K1, max(Q, 16)
+    def cost(layout: tuple[int, ...]) -> float:
+        start, total = layout[0], float(layout[0] * P)
+        for width in layout[1:]:  # fixed-width levels
+            total += g2 * width * max(q_of(start), 16) + LEVEL_COST * P
+            start += width
+        return total + g2 * max(kmax - start, 1) * max(q_of(start), 16) + LEVEL_COST * P
+
+    layouts = [(k0,) for k0 in range(1, max(kmax, 1) + 1)]
+    if max_levels >= 2:
+        layouts += [(k0, k1) for k0 in range(1, kmax) for k1 in range(1, kmax - k0)]
+    best = min(layouts, key=cost)
+    if old is not None:
+        layout = tuple(old[:1]) if len(old) == 3 else tuple(old[:2])
+        caps = list(old[len(layout):])  # (K_last, Q1) or (Q1, K_last, Q2)
+        if adapt and layout != best and cost(layout) > RELAYOUT * cost(best):
+            old = None
+    if old is None:
+        layout = best
+        caps = [0, 0] if len(layout) == 1 else [0, 0, 0]
+    K0 = layout[0]
+    if len(layout) == 1:
+        K1 = _grow(caps[0], max(kmax - K0, 1), growth)
+        return K0, K1, max(_grow(caps[1], q_of(K0), growth, 16), 16)
+    K1 = layout[1]
+    Q1 = max(_grow(caps[0], q_of(K0), growth, 16), 16)
+    K2 = _grow(caps[1], max(kmax - K0 - K1, 1), growth)
+    Q2 = max(_grow(caps[2], q_of(K0 + K1), growth, 16), 16)
+    return K0, K1, Q1, K2, Q2
 
 
-def overflow_columns(counts: torch.Tensor, K0: int, Q: int
+def level_shapes(capacity: tuple[int, ...]) -> list[tuple[int, int, int]]:
+    """``(start, K, Q)`` of each overflow level of ``capacity`` (see
+    :func:`choose_capacity`): its first slot, its rows and its columns."""
+    start, out = capacity[0], []
+    for i in range(1, len(capacity), 2):
+        K, Q = capacity[i], capacity[i + 1]
+        out.append((start, K, Q))
+        start += K
+    return out
+
+
+def overflow_columns(counts: torch.Tensor, start: int, Q: int
                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(ov_rows, ov_slot)`` of :class:`StepPairs`: the particles with more than ``K0``
-    neighbours in ascending order, padded with the sentinel ``P`` to ``Q`` columns, and
-    each particle's column (``Q`` = none)."""
+    """``(rows, slot)`` of an :class:`OverflowLevel`: the particles with more than
+    ``start`` neighbours in ascending order, padded with the sentinel ``P`` to ``Q``
+    columns, and each particle's column (``Q`` = none)."""
     P = counts.shape[0]
-    ov_rows = (counts > K0).nonzero().squeeze(1)
-    q = ov_rows.shape[0]
-    ov_slot = torch.full((P,), Q, dtype=torch.int64, device=counts.device)
-    ov_slot[ov_rows] = torch.arange(q, device=counts.device)
-    return torch.cat([ov_rows, ov_rows.new_full((Q - q,), P)]), ov_slot
+    rows = (counts > start).nonzero().squeeze(1)
+    q = rows.shape[0]
+    slot = torch.full((P,), Q, dtype=torch.int64, device=counts.device)
+    slot[rows] = torch.arange(q, device=counts.device)
+    return torch.cat([rows, rows.new_full((Q - q,), P)]), slot
 
 
 def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.Tensor,
                P: int, n: int, types: torch.Tensor, same_ring_radius: float,
-               capacity: tuple[int, int, int] | None, adapt: bool = True) -> StepPairs:
+               capacity: tuple[int, ...] | None, adapt: bool = True) -> StepPairs:
     """Build :class:`StepPairs` from a Verlet list's compact pairs (see
     :func:`torchrings.neighbors.neighbor_pairs`) of rings of ``n`` particles, with at
-    least ``capacity`` (see :func:`choose_capacity`; ``adapt=False`` keeps its K0)."""
+    least ``capacity`` (see :func:`choose_capacity`; ``adapt=False`` keeps its layout)."""
     device = i.device
     rings = ring_of(P, n, device)
     ring_j = rings.index_select(0, j)
@@ -215,22 +296,26 @@ def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.
     rank = torch.arange(group.shape[0], device=device) - (
         torch.cumsum(per, 0) - per).index_select(0, group)
     counts = torch.bincount(i, minlength=P)
-    K0, K1, Q = choose_capacity(counts, capacity, adapt=adapt)
+    capacity = choose_capacity(counts, capacity, adapt=adapt)
     if P >= 1 << INDEX_BITS:
         raise ValueError(f"{P} particles: the step table packs indices below 2**{INDEX_BITS}")
     packed = j.to(torch.int32) | (code.to(torch.int32) << INDEX_BITS)
+    K0 = capacity[0]
     main_t = torch.full((K0, P), P, dtype=torch.int32, device=device)
     sel = (rank < K0).nonzero().squeeze(1)
     flat = rank.index_select(0, sel) * P + i.index_select(0, sel)
     main_t.view(-1).index_put_((flat,), packed.index_select(0, sel))
-    ov_rows, ov_slot = overflow_columns(counts, K0, Q)
-    ov_t = torch.full((K1, Q), P, dtype=torch.int32, device=device)
-    extra = (rank >= K0).nonzero().squeeze(1)
-    if extra.numel():
-        flat = (rank.index_select(0, extra) - K0) * Q + ov_slot.index_select(
-            0, i.index_select(0, extra))
-        ov_t.view(-1).index_put_((flat,), packed.index_select(0, extra))
-    return StepPairs(main_t, ov_t, ov_rows, ov_slot, (K0, K1, Q))
+    levels = []
+    for start, K, Q in level_shapes(capacity):
+        rows, slot = overflow_columns(counts, start, Q)
+        table = torch.full((K, Q), P, dtype=torch.int32, device=device)
+        sel = ((rank >= start) & (rank < start + K)).nonzero().squeeze(1)
+        if sel.numel():
+            flat = (rank.index_select(0, sel) - start) * Q + slot.index_select(
+                0, i.index_select(0, sel))
+            table.view(-1).index_put_((flat,), packed.index_select(0, sel))
+        levels.append(OverflowLevel(table, rows, slot))
+    return StepPairs(main_t, tuple(levels), capacity)
 
 
 # ---------------------------------------------------------------------- the compiled build
@@ -422,11 +507,12 @@ def run_length(length: torch.Tensor) -> int | None:
 
 def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
                         types: torch.Tensor, radius: float, same_ring_radius: float,
-                        capacity: tuple[int, int, int] | None, margin: float
-                        ) -> StepPairs | None:
+                        capacity: tuple[int, ...] | None, margin: float,
+                        adapt: bool = True) -> StepPairs | None:
     """:class:`StepPairs` of ``(R, n, 2)`` positions, equal to
-    ``step_pairs(*neighbor_pairs(...))`` (replicas placed ``margin`` apart), or None when
-    the packing is too dense for one word per run (the caller then builds eagerly)."""
+    ``step_pairs(*neighbor_pairs(...))`` (replicas placed ``margin`` apart; ``adapt`` as
+    there), or None when the packing is too dense for one word per run (the caller then
+    builds eagerly)."""
     R, n, _ = positions.shape
     P = R * n
     if P >= 1 << INDEX_BITS:
@@ -445,12 +531,16 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     cut2, same2 = float(radius) ** 2, float(same_ring_radius) ** 2
     words, counts = _compiled("count", _count_pass)(sx, sy, tagged, first, start, length,
                                                     n, cut2, same2, L)
-    K0, K1, Q = choose_capacity(counts, capacity)
+    capacity = choose_capacity(counts, capacity, adapt=adapt)
     inverse = torch.empty_like(order).index_put_((order.to(torch.int64),),
                                                  torch.arange(P, device=order.device,
                                                               dtype=torch.int32))
-    main = _main_rows(words, tagged, first, start, inverse, n, K0)
+    main = _main_rows(words, tagged, first, start, inverse, n, capacity[0])
     fill = _compiled("fill", _fill_pass)
-    ov_rows, ov_slot = overflow_columns(counts, K0, Q)
-    ov = fill(words, tagged, first, start, inverse, ov_rows.to(torch.int32), n, K0, K1)
-    return StepPairs(main, ov, ov_rows, ov_slot, (K0, K1, Q))
+    levels = []
+    for first_slot, K, Q in level_shapes(capacity):
+        rows, slot = overflow_columns(counts, first_slot, Q)
+        table = fill(words, tagged, first, start, inverse, rows.to(torch.int32), n,
+                     first_slot, K)
+        levels.append(OverflowLevel(table, rows, slot))
+    return StepPairs(main, tuple(levels), capacity)

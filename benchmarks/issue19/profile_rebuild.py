@@ -95,7 +95,7 @@ print(f"count pass {ms:.2f}")
 words, counts = r
 ms, cap = T(lambda: st.choose_capacity(counts, sim._step_capacity))
 print(f"choose_capacity {ms:.2f} {cap}")
-K0, K1, Q = cap
+K0 = cap[0]
 inverse = torch.empty_like(order32).index_put_(
     (order32.to(torch.int64),), torch.arange(P, dtype=torch.int32)
 )
@@ -103,10 +103,13 @@ fill = st._compiled("fill", st._fill_pass)
 ar = torch.arange(P, dtype=torch.int32)
 ms, _ = T(lambda: fill(words, tagged, first, start, inverse, ar, n, 0, K0))
 print(f"fill main {ms:.2f}")
-ov_rows, ov_slot = st.overflow_columns(counts, K0, Q)
-ms, _ = T(lambda: fill(words, tagged, first, start, inverse, ov_rows.to(torch.int32), n, K0, K1))
-print(f"fill ov {ms:.2f}")
-ms, _ = T(lambda: st.overflow_columns(counts, K0, Q))
+for level, (s0, K, Q) in enumerate(st.level_shapes(cap)):
+    rows, _ = st.overflow_columns(counts, s0, Q)
+    ms, _ = T(lambda r=rows, s0=s0, K=K: fill(words, tagged, first, start, inverse,
+                                               r.to(torch.int32), n, s0, K))
+    print(f"fill level {level + 1} {ms:.2f}")
+s0, _, Q = st.level_shapes(cap)[0]
+ms, _ = T(lambda: st.overflow_columns(counts, s0, Q))
 print(f"overflow_columns {ms:.2f}")
 ms, _ = T(lambda: nl.mark_built(x, s.system, s.n_systems))
 print(f"mark_built {ms:.2f}")
