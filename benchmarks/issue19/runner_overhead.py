@@ -9,8 +9,12 @@ separate runs). The first ``warm`` steps (compilation of the step and of the rec
 energies) are left out, and so is the summary figure after the loop.
 
     python benchmarks/issue19/runner_overhead.py [steps] [warm] [threads] [checkpoint]
+        [OVERRIDE ...]
 
 ``checkpoint``: the campaign checkpoint to start from (default: the N = 10^4 job's).
+``OVERRIDE``: more Hydra overrides, for example ``skin=0.65 skin_steps=0``: the job
+starts at the default skin, and with the experiment's adaptive skin (``skin_steps: 20``)
+its first skin changes (one compile each) fall inside the timed steps.
 """
 
 # ruff: noqa: E402  (threads are set before the imports)
@@ -46,7 +50,7 @@ t_max = (steps + warm) * dt
 with initialize_config_module(config_module="torchrings.conf", version_base="1.3"):
     cfg = compose("config", overrides=["+experiment=fig4", "Pe=0.4", "compile=true",
                                        f"threads={threads}", f"t_max={t_max:g}",
-                                       "progress_every=1000000"])
+                                       "progress_every=1000000", *sys.argv[5:]])
 cfg = C.to_dict(cfg)
 job_dir = Path(tempfile.mkdtemp(prefix="runner_overhead_"))
 job = run.Job(cfg, job_dir)
