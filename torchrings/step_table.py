@@ -234,23 +234,18 @@ def choose_capacity(counts: torch.Tensor, old: tuple[int, ...] | None,
     if max_levels >= 2:
         layouts += [(k0, k1) for k0 in range(1, kmax) for k1 in range(1, kmax - k0)]
     best = min(layouts, key=cost)
-    if old is not None:
-        layout = tuple(old[:1]) if len(old) == 3 else tuple(old[:2])
-        caps = list(old[len(layout):])  # (K_last, Q1) or (Q1, K_last, Q2)
-        if adapt and layout != best and cost(layout) > RELAYOUT * cost(best):
-            old = None
-    if old is None:
+    levels = level_shapes(old) if old is not None else []
+    layout = (old[0], *(K for _, K, _ in levels[:-1])) if old is not None else best
+    if old is None or (adapt and layout != best and cost(layout) > RELAYOUT * cost(best)):
         layout = best
-        caps = [0, 0] if len(layout) == 1 else [0, 0, 0]
-    K0 = layout[0]
-    if len(layout) == 1:
-        K1 = _grow(caps[0], max(kmax - K0, 1), growth)
-        return K0, K1, max(_grow(caps[1], q_of(K0), growth, 16), 16)
-    K1 = layout[1]
-    Q1 = max(_grow(caps[0], q_of(K0), growth, 16), 16)
-    K2 = _grow(caps[1], max(kmax - K0 - K1, 1), growth)
-    Q2 = max(_grow(caps[2], q_of(K0 + K1), growth, 16), 16)
-    return K0, K1, Q1, K2, Q2
+        levels = [(0, 0, 0)] * len(best)  # nothing to keep: every shape from the counts
+    out, start = [layout[0]], layout[0]
+    for i, (_, K_old, Q_old) in enumerate(levels):
+        last = i == len(levels) - 1  # only the last level's width follows the counts
+        K = _grow(K_old, max(kmax - start, 1), growth) if last else layout[i + 1]
+        out += [K, max(_grow(Q_old, q_of(start), growth, 16), 16)]
+        start += K
+    return tuple(out)
 
 
 def level_shapes(capacity: tuple[int, ...]) -> list[tuple[int, int, int]]:
