@@ -23,6 +23,7 @@ from typing import NamedTuple
 import torch
 
 from .forces import SENTINEL_COORD, Coefficients
+from .neighbors import take
 from .step_table import StepPairs, unpack_slots
 
 #: Columns (particles) per block of the eager step: its temporaries stay in cache.
@@ -59,10 +60,6 @@ def step_constants(c: Coefficients) -> StepConstants:
     return StepConstants(*(value(c) for value in STEP_CONSTANTS.values()))
 
 
-def _take(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    return src.index_select(0, idx.reshape(-1)).view(idx.shape)
-
-
 def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.Tensor,
                pk: torch.Tensor, k: StepConstants
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -77,8 +74,8 @@ def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.T
     eps_c, eps_adh, inv_s, s2, la2, lL2 = (k.eps_c, k.eps_adh, k.inv_sigma, k.sigma2,
                                            k.l_adh2, k.l_Lambda2)
     idx, other, type1 = unpack_slots(pk)
-    gx = _take(xs, idx) - px  # x_k - x_i
-    gy = _take(ys, idx) - py
+    gx = take(xs, idx) - px  # x_k - x_i
+    gy = take(ys, idx) - py
     r2 = gx * gx + gy * gy
     w = torch.where(r2 <= s2, eps_c, (other & (r2 <= la2)).to(xs.dtype) * eps_adh)
     coef = w * (torch.rsqrt(r2.clamp(min=1e-30)) - inv_s)
@@ -160,11 +157,11 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
         zero = fx.new_zeros(1)
         for i in range(1, len(sp), 3):
             table, rows, slot = sp[i:i + 3]
-            ox, oy, o1, oa = pair_block(xs, ys, _take(xs, rows), _take(ys, rows), table, k)
-            fx = fx + _take(torch.cat([ox, zero]), slot)
-            fy = fy + _take(torch.cat([oy, zero]), slot)
-            n1 = n1 + _take(torch.cat([o1, zero]), slot)
-            na = na + _take(torch.cat([oa, zero]), slot)
+            ox, oy, o1, oa = pair_block(xs, ys, take(xs, rows), take(ys, rows), table, k)
+            fx = fx + take(torch.cat([ox, zero]), slot)
+            fy = fy + take(torch.cat([oy, zero]), slot)
+            n1 = n1 + take(torch.cat([o1, zero]), slot)
+            na = na + take(torch.cat([oa, zero]), slot)
     fx, fy, n1, na = fx.view(R, n), fy.view(R, n), n1.view(R, n), na.view(R, n)
 
     def shifted(plane: torch.Tensor, offset: int) -> torch.Tensor:  # plane[i + offset]

@@ -66,6 +66,26 @@ def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: in
     return torch.stack([col, row], dim=1).to(positions.dtype) * extent
 
 
+def take(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``src[idx]`` for a 1-D ``src`` and indices ``idx`` of any shape, all in range.
+
+    Written as ``torch.gather``, which inductor lowers without the negative-index wrap
+    that ``src[idx]`` and ``index_select`` get (an int64 compare and blend per lane before
+    every gather). The compiled pair loop, the table passes and :func:`stencil_runs`
+    gather through it (``benchmarks/RESULTS.md``, issue 19, sixth session).
+    """
+    # gather along the last dimension of ``src`` broadcast to ``idx``'s shape: no reshape
+    # of ``idx``, which would make inductor write the indices to memory first
+    wide = src.expand(*idx.shape[:-1], src.shape[0]) if idx.dim() > 1 else src
+    return torch.gather(wide, -1, idx.to(torch.int64))
+
+
+def take_columns(src: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """``src[:, cols]`` for a 2-D ``src`` (:func:`take` along the columns)."""
+    index = cols.to(torch.int64)[None, :].expand(src.shape[0], -1)
+    return torch.gather(src, 1, index)
+
+
 def check_finite(points: torch.Tensor) -> None:
     """Raise a ``ValueError`` that says so when ``points`` hold NaN or inf (a host sync)."""
     if not bool(torch.isfinite(points).all()):
@@ -114,8 +134,8 @@ def stencil_runs(sorted_cell: torch.Tensor, shape: torch.Tensor, starts: torch.T
     ry = scy[None, :] + dys[:, None]  # (stencil rows, P)
     inside = (ry >= 0) & (ry < ncy)
     ry = torch.minimum(ry.clamp(min=0), ncy - 1) * ncx
-    start = starts[(left[None, :] + ry).to(torch.int64)]
-    length = torch.where(inside, ends[(right[None, :] + ry).to(torch.int64)] - start, 0)
+    start = take(starts, left[None, :] + ry)
+    length = torch.where(inside, take(ends, right[None, :] + ry) - start, 0)
     return start, length
 
 

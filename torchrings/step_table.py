@@ -57,6 +57,8 @@ from .neighbors import (
     replica_offsets,
     ring_of,
     stencil_runs,
+    take,
+    take_columns,
 )
 
 # ---------------------------------------------------------------------- the table
@@ -363,10 +365,10 @@ def _candidates(sx, sy, tagged, first, start, length, n: int, cut2: float, same2
     b = torch.arange(L, device=sx.device, dtype=torch.int32)[None, :, None]
     valid = b < length[:, None, :]
     cand = torch.where(valid, start[:, None, :] + b, 0)
-    dx = sx[cand] - sx
-    dy = sy[cand] - sy
+    dx = take(sx, cand) - sx
+    dy = take(sy, cand) - sy
     r2 = dx * dx + dy * dy
-    j = tagged[cand] & TAG_MASK
+    j = take(tagged, cand) & TAG_MASK
     i = tagged & TAG_MASK
     same = (j >= first) & (j < first + n)
     gap = (j - i).abs()
@@ -401,10 +403,10 @@ def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: in
     """
     P = tagged.shape[0]
     real = cols < P
-    at = inverse.index_select(0, torch.where(real, cols, 0)).to(torch.int64)
-    w = words.index_select(1, at)  # (ROWS, C)
-    st = start.index_select(1, at)
-    ring_first = first.index_select(0, at)
+    at = take(inverse, torch.where(real, cols, 0))
+    w = take_columns(words, at)  # (ROWS, C)
+    st = take_columns(start, at)
+    ring_first = take(first, at)
     pc = _popcount(w)
     cum = torch.cumsum(pc, 0, dtype=w.dtype)
     k = torch.arange(first_row, first_row + rows, device=w.device, dtype=w.dtype)[:, None]
@@ -421,7 +423,7 @@ def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: in
         # condition holds a shift by a vector always took ``t`` (torch 2.13; see
         # tests/test_step_table.py::test_compiled_build_and_step_equal_eager_at_every_vector_width)
         m = m + (_popcount(wk & ((1 << t) - 1)) <= kk).to(m.dtype) * (t - m)
-    tj = tagged[torch.where(found, st.gather(0, run) + m.to(torch.int32), 0)]
+    tj = take(tagged, torch.where(found, st.gather(0, run) + m.to(torch.int32), 0))
     j = tj & TAG_MASK
     other = (j < ring_first) | (j >= ring_first + n)
     code = other.to(torch.int32) + (other & ((tj >> TAG_BIT) > 0)).to(torch.int32)
@@ -431,8 +433,7 @@ def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: in
 def _pop_setup(words, start, first, inverse):
     """The run words, run starts and ring-first index of every particle in original order
     (``(ROWS, P)``, ``(ROWS, P)``, ``(P,)``), for :func:`_pop_lowest`."""
-    at = inverse.to(torch.int64)
-    return words.index_select(1, at), start.index_select(1, at), first.index_select(0, at)
+    return take_columns(words, inverse), take_columns(start, inverse), take(first, inverse)
 
 
 def _pop_lowest(words, start, ring_first, tagged, n: int
@@ -453,7 +454,7 @@ def _pop_lowest(words, start, ring_first, tagged, n: int
         st = torch.where(nonzero[r], start[r], st)
     found = cur != 0
     bit = _popcount((cur & -cur) - 1)  # index of the lowest set bit (garbage if none)
-    tj = tagged[torch.where(found, st + bit.to(st.dtype), 0)]
+    tj = take(tagged, torch.where(found, st + bit.to(st.dtype), 0))
     j = tj & TAG_MASK
     other = (j < ring_first) | (j >= ring_first + n)
     code = other.to(torch.int32) + (other & ((tj >> TAG_BIT) > 0)).to(torch.int32)

@@ -54,3 +54,7 @@ for k, sim in sims.items():
     print(f"  {k:6s}: {rounds * steps * P / wall[k]:.3e} particle-steps/s, "
           f"{rounds * steps / max(builds[k], 1):.1f} steps per rebuild, "
           f"capacity {sim.step_pairs.capacity}")
+a, b = sims["before"].state, sims["after"].state
+if a.step == b.step:  # the same state, seed and steps: the trajectories of the two trees
+    print(f"  after {a.step} steps: max |x_before - x_after| = "
+          f"{float((a.positions - b.positions).abs().max()):.3g}")

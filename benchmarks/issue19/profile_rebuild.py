@@ -1,6 +1,9 @@
 """Time each part of the compiled step table's rebuild, and the step function, at N rings.
 
     python benchmarks/issue19/profile_rebuild.py 10000 2   # N, threads
+    python benchmarks/issue19/profile_rebuild.py CHECKPOINT.pt 1   # a campaign state
+
+With a checkpoint, replica 0 of its state (settled) is profiled, at skin 0.65.
 
 The equilibrated state (200 eager steps from ``mixed``) is cached in the temp directory
 and shared with ``ab_before_after.py``.
@@ -16,22 +19,33 @@ from pathlib import Path
 import torch
 
 torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 2)
-N = int(sys.argv[1]) if len(sys.argv) > 1 else 10000
+ARG = sys.argv[1] if len(sys.argv) > 1 else "10000"
 from torchrings import neighbors as nb
 from torchrings import step_table as st
 from torchrings.params import ModelParams
 from torchrings.simulation import Simulation
 from torchrings.state import RingState, init_state
 
-p = Path(tempfile.gettempdir()) / f"torchrings_eq_{N}.pt"
-params = ModelParams(N=N, Pe=0.4, Lambda=10.0)
-if not p.exists():
-    s = init_state(params, mode="mixed", seed=0, dtype=torch.float32)
-    sim = Simulation(params, s, seed=0)
-    sim.run(200)
-    torch.save(sim.state.state_dict(), p)
-state = RingState.from_state_dict(torch.load(p, weights_only=True))
-sim = Simulation(params, state, seed=1, compile=True)
+if ARG.endswith(".pt"):
+    import yaml
+
+    from torchrings.config import model_params
+
+    ckpt = torch.load(ARG, weights_only=False)
+    params = model_params(yaml.safe_load(ckpt["config_yaml"]))[0]
+    state = RingState.from_state_dict(ckpt["sim"]["state"]).replica(0)
+    sim = Simulation(params, state, seed=1, compile=True, skin=0.65)
+else:
+    N = int(ARG)
+    p = Path(tempfile.gettempdir()) / f"torchrings_eq_{N}.pt"
+    params = ModelParams(N=N, Pe=0.4, Lambda=10.0)
+    if not p.exists():
+        s = init_state(params, mode="mixed", seed=0, dtype=torch.float32)
+        sim = Simulation(params, s, seed=0)
+        sim.run(200)
+        torch.save(sim.state.state_dict(), p)
+    state = RingState.from_state_dict(torch.load(p, weights_only=True))
+    sim = Simulation(params, state, seed=1, compile=True)
 sim.run(3)
 x = sim.state.positions
 s = sim.state
@@ -102,7 +116,12 @@ inverse = torch.empty_like(order32).index_put_(
 fill = st._compiled("fill", st._fill_pass)
 ar = torch.arange(P, dtype=torch.int32)
 ms, _ = T(lambda: fill(words, tagged, first, start, inverse, ar, n, 0, K0))
-print(f"fill main {ms:.2f}")
+print(f"fill main (the binary-lifting pass, not used for the main table) {ms:.2f}")
+ms, _ = T(lambda: st._main_rows(words, tagged, first, start, inverse, n, K0))
+print(f"main rows ({K0} pops) {ms:.2f}")
+ms, _ = T(lambda: torch.empty_like(order32).index_put_(
+    (order32.to(torch.int64),), torch.arange(P, dtype=torch.int32)))
+print(f"inverse {ms:.2f}")
 for level, (s0, K, Q) in enumerate(st.level_shapes(cap)):
     rows, _ = st.overflow_columns(counts, s0, Q)
     ms, _ = T(lambda r=rows, s0=s0, K=K: fill(words, tagged, first, start, inverse,
