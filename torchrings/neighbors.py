@@ -67,7 +67,8 @@ def replica_offsets(positions: torch.Tensor, system: torch.Tensor, n_systems: in
 
 
 def take(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``src[idx]`` for a 1-D ``src`` and indices ``idx`` of any shape, all in range.
+    """``src[idx]`` for a 1-D ``src`` and indices ``idx`` of one or more dimensions, all
+    in range.
 
     Written as ``torch.gather``, which inductor lowers without the negative-index wrap
     that ``src[idx]`` and ``index_select`` get (an int64 compare and blend per lane before
