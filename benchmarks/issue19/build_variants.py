@@ -23,6 +23,7 @@ import yaml
 
 torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 1)
 import torch._dynamo
+from build_pieces import pops_fused
 
 from torchrings import compile_options as co
 from torchrings import neighbors as nb
@@ -72,15 +73,6 @@ def span_count(sx, sy, tagged, first, start, length, n, cut2, same2, T):
     w = ((valid & (r2 <= limit)).to(torch.int64) << t.to(torch.int64)).sum(0)
     per = st._popcount(w)
     return w, torch.zeros_like(per).index_put(((tagged & st.TAG_MASK).to(torch.int64),), per)
-
-
-def pops_fused(words, start, first, inverse, tagged, n, K0):
-    w, stt, rf = st._pop_setup(words, start, first, inverse)
-    out = []
-    for _ in range(K0):
-        w, slots = st._pop_lowest(w, stt, rf, tagged, n)
-        out.append(slots)
-    return torch.stack(out)
 
 
 def runs_float_div(sorted_cell, shape, starts, ends):

@@ -9,11 +9,12 @@ alternating rounds, 1 thread.
 # ruff: noqa: E402  (threads are set before the imports)
 
 import sys
-import time
 
 import torch
 
 torch.set_num_threads(1)
+from build_pieces import call_times
+
 import torchrings as tr
 from torchrings import compile_options as co
 from torchrings import kernels as kn
@@ -57,13 +58,7 @@ assert all(torch.equal(u, v) for u, v in zip(a(xs, ys, pk), b(xs, ys, pk), stric
 
 
 def timed(f, calls=30):
-    f()
-    ts = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    ts.sort()
+    ts = call_times(f, calls)
     return f"{ts[0] * 1e3:.2f} / {ts[calls // 2] * 1e3:.2f} ms"
 
 

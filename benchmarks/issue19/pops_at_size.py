@@ -2,7 +2,8 @@
 pops (one compiled pop per row, as ``step_table._main_rows`` does) against the same pops
 fused into one compiled function, and the count pass; on the initial state of N rings
 after a few eager steps. Min of 5 calls, 3 alternating rounds, one process. The setup
-mirrors ``build_variants.py``, which takes a checkpoint instead.
+mirrors ``build_variants.py``, which takes a checkpoint instead; the fused pops are
+``build_pieces.pops_fused``.
 
     python benchmarks/issue19/pops_at_size.py N [THREADS] [STEPS]
 """
@@ -15,6 +16,8 @@ import time
 import torch
 
 torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 1)
+from build_pieces import call_times, pops_fused
+
 import torchrings as tr
 from torchrings import compile_options as co
 from torchrings import neighbors as nb
@@ -43,15 +46,6 @@ inverse = torch.empty_like(order).index_put_((order.to(torch.int64),),
                                              torch.arange(P, dtype=torch.int32))
 
 
-def pops_fused(words, start, first, inverse, tagged, n, K0):
-    w, stt, rf = st._pop_setup(words, start, first, inverse)
-    out = []
-    for _ in range(K0):
-        w, slots = st._pop_lowest(w, stt, rf, tagged, n)
-        out.append(slots)
-    return torch.stack(out)
-
-
 t0 = time.perf_counter()
 fused = torch.compile(pops_fused, dynamic=False, options=co.compile_options(None))
 fargs = (words, start, first, inverse, tagged, n, K0)
@@ -61,13 +55,7 @@ print(f"{P} particles, L = {L}, words {words.dtype}, K0 = {K0}; fused compiled i
 
 
 def best_ms(f, calls=5):
-    f()
-    ts = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return min(ts) * 1e3
+    return call_times(f, calls)[0] * 1e3
 
 
 for r in range(3):
