@@ -5,7 +5,7 @@ rebuild and the step table's capacity of each.
 
     git worktree add /tmp/before COMMIT
     mkdir -p /tmp/abpkg && cp -r /tmp/before/torchrings /tmp/abpkg/torchrings_before
-    python benchmarks/issue19/ab_commits.py CHECKPOINT [THREADS] [ROUNDS] [STEPS] [SKIN]
+    python benchmarks/issue19/ab_commits.py CHECKPOINT [THREADS] [ROUNDS] [STEPS] [SKIN|B,A]
 """
 
 # ruff: noqa: E402  (threads are set and sys.path prepared before the imports)
@@ -22,7 +22,9 @@ path = sys.argv[1]
 torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 1)
 rounds = int(sys.argv[3]) if len(sys.argv) > 3 else 6
 steps = int(sys.argv[4]) if len(sys.argv) > 4 else 150
-skin = float(sys.argv[5]) if len(sys.argv) > 5 else 0.65
+# SKIN, or BEFORE_SKIN,AFTER_SKIN (e.g. the old default 1.0 against the adaptive skin's 0.65)
+skins = [float(v) for v in (sys.argv[5] if len(sys.argv) > 5 else "0.65").split(",")]
+skin_of = {"before": skins[0], "after": skins[-1]}
 
 ckpt = torch.load(path, weights_only=False)
 cfg = yaml.safe_load(ckpt["config_yaml"])
@@ -31,8 +33,8 @@ for name, pkg in (("before", "torchrings_before"), ("after", "torchrings")):
     params = import_module(pkg + ".config").model_params(cfg)[0]
     state = import_module(pkg + ".state").RingState.from_state_dict(
         ckpt["sim"]["state"]).replica(0)
-    sim = import_module(pkg + ".simulation").Simulation(params, state, seed=3, skin=skin,
-                                                         compile=True)
+    sim = import_module(pkg + ".simulation").Simulation(params, state, seed=3,
+                                                         skin=skin_of[name], compile=True)
     sim.run(steps)  # compiles; the table's capacity settles
     sims[name] = sim
 wall = dict.fromkeys(sims, 0.0)
@@ -48,7 +50,7 @@ for r in range(rounds):
         if sim.step_pairs.capacity != cap:
             print(f"  round {r}: {k} capacity {cap} -> {sim.step_pairs.capacity} (compiled)")
 P = sims["after"].state.n_particles
-print(f"{path}: replica 0, {P} particles, {rounds} x {steps} steps each, skin {skin}, "
+print(f"{path}: replica 0, {P} particles, {rounds} x {steps} steps each, skin {skin_of}, "
       f"{torch.get_num_threads()} thread(s)")
 for k, sim in sims.items():
     print(f"  {k:6s}: {rounds * steps * P / wall[k]:.3e} particle-steps/s, "
