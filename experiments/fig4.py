@@ -317,15 +317,24 @@ def main() -> None:
             print(f"{fname}: kept {n} earlier row(s) of jobs not among the runs")
 
     for r in fit_rows:
-        print(f"{r['job']} (N = {r['N']}, Pe = {r['Pe']:g}, f = {r['f']:g}, "
-              f"{r['replicas']} replica(s)): gamma ~ t^({r['gamma_exponent']:.3f} ± "
+        head = (f"{r['job']} (N = {r['N']}, Pe = {r['Pe']:g}, f = {r['f']:g}, "
+                f"{r['replicas']} replica(s))")
+        if not r["t_final"] > r["fit_t_min"]:  # its row says how far it got
+            print(f"{head}: at t = {r['t_final']:g}, not yet in the fit window (from "
+                  f"t = {r['fit_t_min']:g}): no exponents yet")
+            continue
+        print(f"{head}: gamma ~ t^({r['gamma_exponent']:.3f} ± "
               f"{r['gamma_exponent_err']:.3f}), M ~ t^({r['M_exponent']:.3f} ± "
               f"{r['M_exponent_err']:.3f}) over [{r['fit_t_min']:g}, {r['fit_t_max']:g}]")
     for g in glist:
         for name in QUANTITIES:
             p = gfits[g.key][name]
-            print(f"{g.label} ({len(g.series)} replica(s), pooled): {name} fitted over "
-                  f"t = {p.t_min:g}-{p.t_max:g}: {verdict(name, p.exponent, p.exponent_err)}")
+            if math.isfinite(p.exponent):
+                print(f"{g.label} ({len(g.series)} replica(s), pooled): {name} fitted over "
+                      f"t = {p.t_min:g}-{p.t_max:g}: "
+                      f"{verdict(name, p.exponent, p.exponent_err)}")
+            else:
+                print(f"{g.label}: {name}: no pooled fit (no data from t = {a.t_min:g} on)")
             ls = slopes[g.key][name]
             ok = np.flatnonzero(np.isfinite(ls.slope))
             if ok.size == 0:

@@ -166,6 +166,32 @@ def test_fig4_local_slopes_pooling_and_kept_rows(tmp_path: Path) -> None:
         assert float(r["phi_interior"]) == pytest.approx(0.895, rel=0.03)
 
 
+def test_fig4_run_short_of_the_fit_window_says_so(tmp_path: Path) -> None:
+    """A job that has not reached ``--t-min`` yet (a young campaign run) gets its row in
+    fig4.csv with ``t_final`` (how far it got) and no exponents, and the printout says so
+    instead of printing NaN exponents; a job beside it is fitted as usual."""
+    runs, out = tmp_path / "runs", tmp_path / "fig"
+    _fake_fig4_job(runs, "+experiment=fig4,N=100,replicas=2", 100, 0.3, 2, 1000, -0.25)
+    _fake_fig4_job(runs, "+experiment=fig4,N=300,replicas=2", 300, 0.3, 2, 60, -0.25)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "fig4.py"), "--runs",
+                           str(runs), "--out", str(out), "--t-min", "100"], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert ("+experiment=fig4,N=300,replicas=2 (N = 300, Pe = 0.4, f = 0.3, 2 replica(s)): "
+            "at t = 60, not yet in the fit window (from t = 100): no exponents yet"
+            ) in proc.stdout
+    assert "N = 300, Pe = 0.4, f = 0.3: gamma: no pooled fit (no data from t = 100 on)" \
+        in proc.stdout
+    assert "nan" not in proc.stdout.split("lambda_eff")[0]
+    with open(out / "fig4.csv", newline="") as fh:
+        fits = {r["job"]: r for r in csv.DictReader(fh)}
+    young = fits["+experiment=fig4,N=300,replicas=2"]
+    old = fits["+experiment=fig4,N=100,replicas=2"]
+    assert float(young["t_final"]) == 60.0 and young["gamma_exponent"] == "nan"
+    assert float(old["gamma_exponent"]) == pytest.approx(-0.25, abs=0.01)
+
+
 def test_fig4_curves_split_replicas_by_pe() -> None:
     """A job whose replicas run different Pe (``replica_Pe``) gives one curve per Pe with
     that Pe's replicas; a plain job gives one curve with all of them."""
