@@ -319,7 +319,7 @@ def main() -> None:
     for r in fit_rows:
         head = (f"{r['job']} (N = {r['N']}, Pe = {r['Pe']:g}, f = {r['f']:g}, "
                 f"{r['replicas']} replica(s))")
-        if not r["t_final"] > r["fit_t_min"]:  # its row says how far it got
+        if not math.isfinite(r["gamma_exponent"]):  # its row says how far it got
             print(f"{head}: at t = {r['t_final']:g}, not yet in the fit window (from "
                   f"t = {r['fit_t_min']:g}): no exponents yet")
             continue

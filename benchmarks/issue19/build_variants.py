@@ -23,13 +23,13 @@ import yaml
 
 torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 1)
 import torch._dynamo
-from build_pieces import pops_fused
+from build_pieces import build_inputs, pops_fused
 
 from torchrings import compile_options as co
 from torchrings import neighbors as nb
 from torchrings import step_table as st
 from torchrings.config import model_params
-from torchrings.simulation import Simulation, same_ring_range
+from torchrings.simulation import Simulation
 from torchrings.state import RingState
 
 ckpt = torch.load(sys.argv[1], weights_only=False)
@@ -37,20 +37,11 @@ params = model_params(yaml.safe_load(ckpt["config_yaml"]))[0]
 state = RingState.from_state_dict(ckpt["sim"]["state"]).replica(0)
 sim = Simulation(params, state, seed=1, compile=True, skin=0.65)
 sim.run(3)
-x, s, nl = sim.state.positions, sim.state, sim.nlist
-P, n = x.shape[0] * x.shape[1], s.n_per_ring
-pts = x.detach().reshape(P, 2)
-cut2, same2 = nl.radius**2, (same_ring_range(params) + nl.skin) ** 2
-order, sx, sy, start, length = nb.cell_runs(pts, nl.radius, st._compiled_runs)
-L = st.run_length(length)
-ring_s = nb.ring_of(P, n, x.device).index_select(0, order)
-tagged = order | ((s.types == 1).index_select(0, ring_s).to(torch.int32) << st.TAG_BIT)
-first = ring_s * n
-count = st._compiled("count", st._count_pass)
-words, counts = count(sx, sy, tagged, first, start, length, n, cut2, same2, L)
-K0 = st.choose_capacity(counts, sim._step_capacity)[0]
-inverse = torch.empty_like(order).index_put_((order.to(torch.int64),),
-                                             torch.arange(P, dtype=torch.int32))
+b = build_inputs(sim, sim._step_capacity)
+P, n, pts, sx, sy, start, length, L = b.P, b.n, b.pts, b.sx, b.sy, b.start, b.length, b.L
+tagged, first, count, words, counts, K0, inverse = (b.tagged, b.first, b.count, b.words,
+                                                    b.counts, b.K0, b.inverse)
+cut2, same2 = b.cargs[-2:]
 
 
 def span_count(sx, sy, tagged, first, start, length, n, cut2, same2, T):
@@ -114,7 +105,7 @@ fused = compiled(pops_fused)
 assert torch.equal(fused(words, start, first, inverse, tagged, n, K0),
                    st._main_rows(words, tagged, first, start, inverse, n, K0))
 fused_compile = time.perf_counter() - t0
-_, _, scid, shape, starts, ends = nb.cell_sort(pts, nl.radius)
+_, _, scid, shape, starts, ends = nb.cell_sort(pts, b.radius)
 fdiv_c = compiled(runs_float_div)
 
 
