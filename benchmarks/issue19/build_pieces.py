@@ -57,3 +57,8 @@ def call_times(f: Callable[[], object], calls: int) -> list[float]:
         f()
         ts.append(time.perf_counter() - t0)
     return sorted(ts)
+
+
+def best_ms(f: Callable[[], object], calls: int) -> float:
+    """Milliseconds of the fastest of ``calls`` calls of ``f`` (after one untimed call)."""
+    return call_times(f, calls)[0] * 1e3

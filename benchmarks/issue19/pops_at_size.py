@@ -16,7 +16,7 @@ import time
 import torch
 
 torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 1)
-from build_pieces import build_inputs, call_times, pops_fused
+from build_pieces import best_ms, build_inputs, pops_fused
 
 import torchrings as tr
 from torchrings import compile_options as co
@@ -39,13 +39,9 @@ print(f"{P} particles, L = {L}, words {words.dtype}, K0 = {K0}; fused compiled i
       f"{time.perf_counter() - t0:.0f} s", flush=True)
 
 
-def best_ms(f, calls=5):
-    return call_times(f, calls)[0] * 1e3
-
-
 for r in range(3):
-    a = best_ms(lambda: st._main_rows(words, tagged, first, start, inverse, n, K0))
-    b = best_ms(lambda: fused(*fargs))
-    c = best_ms(lambda: count(*cargs))
+    a = best_ms(lambda: st._main_rows(words, tagged, first, start, inverse, n, K0), 5)
+    b = best_ms(lambda: fused(*fargs), 5)
+    c = best_ms(lambda: count(*cargs), 5)
     print(f"round {r}: {K0} pops {a:.1f} ms, fused {b:.1f} ms; count pass {c:.1f} ms",
           flush=True)

@@ -4,24 +4,13 @@
     python benchmarks/issue19/profile_replicas.py
 """
 
-import time
-
 import torch
+from build_pieces import best_ms
 
 from torchrings import neighbors as nb
 from torchrings.params import ModelParams
 from torchrings.simulation import Simulation
 from torchrings.state import init_state
-
-
-def best_ms(f, k: int = 8) -> float:
-    f()
-    ts = []
-    for _ in range(k):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return min(ts) * 1e3
 
 
 def main() -> None:
@@ -41,8 +30,8 @@ def main() -> None:
         sorted_cells = nb.cell_sort(pts, nl.radius)
         shape = sorted_cells[3]
         print(f"{B} x {N} rings, P = {P}: {int(shape[0] * shape[1])} cells, "
-              f"rebuild {best_ms(sim.rebuild_neighbors):.1f} ms, "
-              f"cell sort {best_ms(lambda p=pts, r=nl.radius: nb.cell_sort(p, r)):.1f} ms, "
+              f"rebuild {best_ms(sim.rebuild_neighbors, 8):.1f} ms, "
+              f"cell sort {best_ms(lambda p=pts, r=nl.radius: nb.cell_sort(p, r), 8):.1f} ms, "
               f"step table capacity {sim.step_pairs.capacity}")
 
 
