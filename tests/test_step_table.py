@@ -163,6 +163,33 @@ def test_compiled_simulation_builds_public_pairs_on_demand():
     assert torch.allclose(a.state.positions, b.state.positions, atol=1e-12)
 
 
+def test_growing_overflow_levels_recompile_neither_the_step_nor_the_fill():
+    """From a lattice the overflow levels grow at almost every rebuild; their shapes are
+    compiled dynamic, so three wider levels (deeper ``K``, more columns ``Q``) reuse one
+    compiled step and fill pass, and each gives the same step bit for bit (the extra
+    slots hold the sentinel). With static shapes each growth compiled both anew."""
+    from torch._dynamo.utils import counters
+
+    p = ModelParams(N=130, Lambda=10.0)
+    eq = tr.Simulation(p, tr.init_state(p, seed=5, dtype=torch.float32), seed=5)
+    eq.run(40)
+    sim = tr.Simulation(p, eq.state, seed=9, compile=True)
+    sim.run(1)
+    base, cap = sim.state, sim.step_pairs.capacity
+    positions, graphs, caps = [], [], []
+    for grow in (1, 2, 3):
+        want = (*cap[:-2], cap[-2] + grow, cap[-1] + 16 * grow)
+        sim.state, sim._step_capacity = base, want
+        sim.rebuild_neighbors()
+        caps.append(sim.step_pairs.capacity)
+        sim.step()
+        positions.append(sim.state.positions)
+        graphs.append(counters["stats"]["unique_graphs"])
+    assert caps == [(*cap[:-2], cap[-2] + g, cap[-1] + 16 * g) for g in (1, 2, 3)]
+    assert graphs[2] == graphs[0]  # no compile for the two later shapes
+    assert torch.equal(positions[0], positions[1]) and torch.equal(positions[0], positions[2])
+
+
 def test_step_table_pairs_give_the_full_search_energies_forces_and_tensions():
     """``sim.pairs`` (the step table as a padded table, no search) gives the energies,
     forces and tensions of a fresh full search, between rebuilds, for two replicas."""

@@ -22,7 +22,7 @@ from .kernels import EAGER_BLOCK, step_constants
 from .neighbors import SKIN_RANGE, SPEED_MARGIN, VerletList  # noqa: F401  (SPEED_MARGIN: was here)
 from .params import ModelParams
 from .state import RingState
-from .step_table import StepPairs, compiled_step_pairs, step_pairs
+from .step_table import StepPairs, compiled_step_pairs, mark_levels_dynamic, step_pairs
 
 #: Default Verlet skin (sigma units): a tradeoff of list width against rebuild rate.
 #: Measured (benchmarks/RESULTS.md, 10^4 rings, dense, Lambda = 10): the fastest particles
@@ -195,6 +195,8 @@ class Simulation:
             nl.build(x, s.system, s.n_systems)
             sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
                             s.n_per_ring, s.types, same_ring, self._step_capacity)
+            if self.compiled:  # the compiled step: one compile for all overflow shapes
+                mark_levels_dynamic(sp)
         self.step_pairs = sp
         self._step_capacity = self.step_pairs.capacity
         if not self.compiled:

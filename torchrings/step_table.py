@@ -34,8 +34,9 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
 
 Only the rebuild syncs with the host (``L`` and the capacities are chosen there), as the
 eager build does. The compiled passes are shared per process; the count pass compiles
-once per ``(P, L)``, the stencil runs and the row pass once per ``P`` and the overflow
-fill once per level shape. ``L`` is rounded up so that it rarely changes, and the
+once per ``(P, L)``, the stencil runs and the row pass once per ``P``, and the overflow
+fill, whose shapes are dynamic (:func:`mark_levels_dynamic`), once in all (or twice, where
+a level is one slot deep). ``L`` is rounded up so that it rarely changes, and the
 capacities only grow while the table's layout stays (:func:`choose_capacity`).
 """
 
@@ -392,11 +393,12 @@ def _count_pass(sx, sy, tagged, first, start, length, n: int, cut2: float, same2
     return words, counts
 
 
-def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: int,
-               rows: int) -> torch.Tensor:
-    """``(rows, C)`` packed slots of the particles ``cols`` (original indices; ``P`` =
-    none): row ``k`` holds the particle's ``(first_row + k)``-th kept candidate in run
-    order, or the sentinel ``P``.
+def _fill_pass(words, tagged, first, start, inverse, cols, ranks, n: int) -> torch.Tensor:
+    """``(K, C)`` packed slots of the particles ``cols`` (original indices; ``P`` =
+    none): row ``k`` holds the particle's ``ranks[k]``-th kept candidate in run order
+    (``ranks``: ``(K,)`` consecutive ranks in the words' dtype), or the sentinel ``P``.
+    ``K`` and ``C`` are passed as shapes, not integers, so that they can stay dynamic
+    (:func:`mark_levels_dynamic`).
 
     The candidate lies in the first run whose cumulative bit count exceeds its rank;
     inside that run, its bit is found by binary lifting on prefix bit counts.
@@ -409,7 +411,7 @@ def _fill_pass(words, tagged, first, start, inverse, cols, n: int, first_row: in
     ring_first = take(first, at)
     pc = _popcount(w)
     cum = torch.cumsum(pc, 0, dtype=w.dtype)
-    k = torch.arange(first_row, first_row + rows, device=w.device, dtype=w.dtype)[:, None]
+    k = ranks[:, None]
     run = (cum[:, None, :] <= k[None]).sum(0)  # (rows, C): the run of slot k, ROWS = none
     found = (run < ROWS) & real
     run = run.clamp(max=ROWS - 1)
@@ -536,7 +538,38 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     levels = []
     for first_slot, K, Q in level_shapes(capacity):
         rows, slot = overflow_columns(counts, first_slot, Q)
-        table = fill(words, tagged, first, start, inverse, rows.to(torch.int32), n,
-                     first_slot, K)
+        cols = rows.to(torch.int32)
+        ranks = torch.arange(first_slot, first_slot + K, device=words.device,
+                             dtype=words.dtype)
+        _maybe_dynamic(cols, 0)
+        _maybe_dynamic(ranks, 0)
+        table = fill(words, tagged, first, start, inverse, cols, ranks, n)
         levels.append(OverflowLevel(table, rows, slot))
-    return StepPairs(main, tuple(levels), capacity)
+    return mark_levels_dynamic(StepPairs(main, tuple(levels), capacity))
+
+
+def _maybe_dynamic(t: torch.Tensor, dim: int) -> None:
+    """Compile ``t``'s dimension ``dim`` as a symbol, not a constant (torch's
+    ``maybe_mark_dynamic``: a size of 0 or 1 is still specialised, without error)."""
+    import torch._dynamo  # only where something is compiled (it takes seconds to import)
+
+    torch._dynamo.maybe_mark_dynamic(t, dim)
+
+
+def mark_levels_dynamic(sp: StepPairs) -> StepPairs:
+    """Mark the overflow levels' shapes (``K`` and ``Q`` of each table, ``Q`` of its
+    ``rows``) dynamic for ``torch.compile``, and return ``sp``.
+
+    These are the shapes that follow the neighbour counts: from a fresh lattice they
+    grow at almost every rebuild of the first thousand steps, and with static shapes the
+    step and the fill pass recompiled at each growth (15 compiles, 330 of the first 343 s
+    of a 1000-ring run on one thread; ``benchmarks/RESULTS.md``, issue 19, eighth
+    session). Marked, each compiles once for every level shape; the main table
+    ``(K0, P)`` stays static (its layout rarely changes), so the pair loop that does
+    most of the work keeps its constant trip counts.
+    """
+    for level in sp.levels:
+        _maybe_dynamic(level.table, 0)
+        _maybe_dynamic(level.table, 1)
+        _maybe_dynamic(level.rows, 0)
+    return sp

@@ -115,7 +115,8 @@ inverse = torch.empty_like(order32).index_put_(
 )
 fill = st._compiled("fill", st._fill_pass)
 ar = torch.arange(P, dtype=torch.int32)
-ms, _ = T(lambda: fill(words, tagged, first, start, inverse, ar, n, 0, K0))
+ms, _ = T(lambda: fill(words, tagged, first, start, inverse, ar,
+                       torch.arange(K0, dtype=words.dtype), n))
 print(f"fill main (the binary-lifting pass, not used for the main table) {ms:.2f}")
 ms, _ = T(lambda: st._main_rows(words, tagged, first, start, inverse, n, K0))
 print(f"main rows ({K0} pops) {ms:.2f}")
@@ -124,8 +125,9 @@ ms, _ = T(lambda: torch.empty_like(order32).index_put_(
 print(f"inverse {ms:.2f}")
 for level, (s0, K, Q) in enumerate(st.level_shapes(cap)):
     rows, _ = st.overflow_columns(counts, s0, Q)
-    ms, _ = T(lambda r=rows, s0=s0, K=K: fill(words, tagged, first, start, inverse,
-                                               r.to(torch.int32), n, s0, K))
+    ranks = torch.arange(s0, s0 + K, dtype=words.dtype)
+    ms, _ = T(lambda r=rows, k=ranks: fill(words, tagged, first, start, inverse,
+                                            r.to(torch.int32), k, n))
     print(f"fill level {level + 1} {ms:.2f}")
 s0, _, Q = st.level_shapes(cap)[0]
 ms, _ = T(lambda: st.overflow_columns(counts, s0, Q))
