@@ -3,10 +3,10 @@ adaptive skin), as a new run begins: the wall time of the first STEPS steps, the
 graphs compiled, and every rebuild that took more than a second or changed the table's
 capacity (where the compiles land).
 
-With ``both``, a commit's package (imported as ``torchrings_before``, see
+With ``both`` (or ``before``), a commit's package (imported as ``torchrings_before``, see
 ``ab_commits.py``) runs the same start first, and the two trajectories are compared.
 
-    python benchmarks/issue19/fresh_start.py N STEPS [REPLICAS] [after|both] [THREADS]
+    python benchmarks/issue19/fresh_start.py N STEPS [REPLICAS] [after|before|both] [THREADS]
 """
 
 # ruff: noqa: E402  (threads are set and sys.path prepared before the imports)
@@ -24,8 +24,8 @@ which = sys.argv[4] if len(sys.argv) > 4 else "after"
 torch.set_num_threads(int(sys.argv[5]) if len(sys.argv) > 5 else 1)
 from torch._dynamo.utils import counters
 
-packages = (("before", "torchrings_before"),) if which == "both" else ()
-packages += (("after", "torchrings"),)
+packages = (("before", "torchrings_before"),) if which in ("both", "before") else ()
+packages += (("after", "torchrings"),) if which != "before" else ()
 sims = {}
 for name, pkg in packages:
     params = import_module(pkg + ".params").ModelParams(N=N, f=0.3, Pe=0.8, Lambda=10.0)
