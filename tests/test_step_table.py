@@ -174,7 +174,11 @@ def test_growing_overflow_levels_recompile_neither_the_step_nor_the_fill():
     eq = tr.Simulation(p, tr.init_state(p, seed=5, dtype=torch.float32), seed=5)
     eq.run(40)
     sim = tr.Simulation(p, eq.state, seed=9, compile=True)
+    before = counters["stats"]["unique_graphs"]
     sim.run(1)
+    # this size is compiled by no other test: a graph must appear here, or the compiled
+    # functions fell back to eager (dynamo's recompile limit) and nothing below is tested
+    assert counters["stats"]["unique_graphs"] > before
     base, cap = sim.state, sim.step_pairs.capacity
     positions, graphs, caps = [], [], []
     for grow in (1, 2, 3):
@@ -182,6 +186,7 @@ def test_growing_overflow_levels_recompile_neither_the_step_nor_the_fill():
         sim.state, sim._step_capacity = base, want
         sim.rebuild_neighbors()
         caps.append(sim.step_pairs.capacity)
+        sim.generators = [torch.Generator().manual_seed(s) for s in sim.seeds]  # same noise
         sim.step()
         positions.append(sim.state.positions)
         graphs.append(counters["stats"]["unique_graphs"])

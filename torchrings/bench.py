@@ -17,7 +17,8 @@ best segment (the machine may be shared) and the JSON keeps every segment.
 Reported per configuration: particle-steps per second ``B N n steps / s``, ms per step,
 the rebuilds per step and the mean time of one rebuild (both in the best segment; the
 rebuild time is part of the step time; a segment in which the step table's capacity grew
-includes a recompilation and says so, ``capacity_changed``), peak memory (before any
+says so, ``capacity_changed``: it includes a recompilation when the table's layout
+changed), peak memory (before any
 statistics), the width K0 of the step table's main part and the mean number of neighbours
 in the step table, and the compile time. The JSON also
 records the machine, the thread count, the torch version and the git commit.
@@ -207,7 +208,8 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
         t = time.perf_counter() - t0
         segments.append({"steps": steps, "seconds": t, "builds": build["n"],
                          "build_seconds": build["s"],
-                         # a new capacity recompiles the compiled step and build
+                         # a new layout recompiles the compiled step (growing overflow
+                         # levels do not: their shapes are dynamic)
                          "capacity_changed": sim.step_pairs.capacity != cap})
     best = min(segments, key=lambda s: s["seconds"])
     peak = _rss_mib()  # before the statistics below (which may search the public list)

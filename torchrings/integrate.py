@@ -54,8 +54,10 @@ def compiled_step() -> Callable:
     """``torch.compile(fused_step, dynamic=False)``, created once per process.
 
     Every :class:`Simulation` shares it, so a resumed or a second simulation of the same
-    shapes (particles, step-table capacity, dtype, device) reuses the compiled code;
-    a new capacity compiles once more (capacities only grow, with headroom, while the skin
-    stays; an adaptive skin changes it a bounded number of times).
+    shapes (particles, step-table layout, dtype, device) reuses the compiled code. The
+    overflow levels' shapes are dynamic (:func:`torchrings.step_table.mark_levels_dynamic`),
+    so their growth compiles nothing; a new layout (the main part's width ``K0``, the
+    number of levels) compiles once more (rare while the skin stays; an adaptive skin
+    changes it a bounded number of times).
     """
     return compiled("step", fused_step)

@@ -77,10 +77,12 @@ class Simulation:
             the last seen speed so that no particle leaves skin/2 unnoticed, and if one
             did anyway a ``RuntimeError`` is raised (never a silently missed pair). The
             skin must cover several steps of motion for this to pay.
-        compile: run the step through ``torch.compile`` (static shapes: one compile per
-            step-table capacity, which only grows while the skin stays (an adaptive skin
-            changes it at most ``SKIN_CHANGES_MAX`` times); the compiled function is shared by
-            every simulation of the process, so a resumed run does not compile again).
+        compile: run the step through ``torch.compile`` (static shapes for the particles
+            and the step table's main part, dynamic ones for its overflow levels, which
+            grow as a fresh state relaxes: one compile per table layout, which changes
+            rarely, and at most ``SKIN_CHANGES_MAX`` times more with an adaptive skin; the
+            compiled function is shared by every simulation of the process, so a resumed
+            run does not compile again).
         skin_steps: 0 (default) keeps the skin fixed; ``k > 0`` adapts it to the
             measured motion so that a list lasts about ``k`` steps
             (:class:`~torchrings.neighbors.VerletList`; ``skin`` is then the first
@@ -163,7 +165,7 @@ class Simulation:
 
         Equal to ``torchrings.energy_terms(sim.state, sim.params_list, sim.pairs)``; with
         ``compile=True`` computed by one compiled function (recompiled only when the
-        table's capacity grows), so equal to rounding. Before the first step (no table
+        table's layout changes), so equal to rounding. Before the first step (no table
         yet) the pairs come from a search of their own, which leaves the Verlet list as
         it is.
         """

@@ -11,7 +11,8 @@ compact pairs (:func:`torchrings.neighbors.neighbor_pairs`), and
 table with about fifty eager passes
 over the candidates and the pairs (compactions, gathers, scatters). Here the same table
 (bit for bit: same pairs, same slot order, same capacities) comes from two fused loops that
-``torch.compile`` turns into one C++ (or Triton) kernel each, with static shapes:
+``torch.compile`` turns into one C++ (or Triton) kernel each, with static shapes (the
+overflow levels' are dynamic):
 
 1. :func:`torchrings.neighbors.cell_runs` (O(P), shared with the eager build): sort the
    points by cell (cells of half the list radius; the sort is eager), then, compiled with
@@ -35,9 +36,10 @@ over the candidates and the pairs (compactions, gathers, scatters). Here the sam
 Only the rebuild syncs with the host (``L`` and the capacities are chosen there), as the
 eager build does. The compiled passes are shared per process; the count pass compiles
 once per ``(P, L)``, the stencil runs and the row pass once per ``P``, and the overflow
-fill, whose shapes are dynamic (:func:`mark_levels_dynamic`), once in all (or twice, where
-a level is one slot deep). ``L`` is rounded up so that it rarely changes, and the
-capacities only grow while the table's layout stays (:func:`choose_capacity`).
+fill, whose shapes are dynamic (:func:`mark_levels_dynamic`), once per ``P`` and word
+type (or twice, where a level is one slot deep). ``L`` is rounded up so that it rarely
+changes, and the capacities only grow while the table's layout stays
+(:func:`choose_capacity`).
 """
 
 from __future__ import annotations

@@ -5,7 +5,9 @@ rebuild and the step table's capacity of each.
 
     git worktree add /tmp/before COMMIT
     mkdir -p /tmp/abpkg && cp -r /tmp/before/torchrings /tmp/abpkg/torchrings_before
-    python benchmarks/issue19/ab_commits.py CHECKPOINT [THREADS] [ROUNDS] [STEPS] [SKIN|B,A]
+    python benchmarks/issue19/ab_commits.py CHECKPOINT [THREADS] [ROUNDS] [STEPS] [SKIN|B,A] [all]
+
+``all`` runs every replica of the checkpoint (a batched system) instead of replica 0.
 """
 
 # ruff: noqa: E402  (threads are set and sys.path prepared before the imports)
@@ -25,14 +27,16 @@ steps = int(sys.argv[4]) if len(sys.argv) > 4 else 150
 # SKIN, or BEFORE_SKIN,AFTER_SKIN (e.g. the old default 1.0 against the adaptive skin's 0.65)
 skins = [float(v) for v in (sys.argv[5] if len(sys.argv) > 5 else "0.65").split(",")]
 skin_of = {"before": skins[0], "after": skins[-1]}
+every_replica = len(sys.argv) > 6 and sys.argv[6] == "all"
 
 ckpt = torch.load(path, weights_only=False)
 cfg = yaml.safe_load(ckpt["config_yaml"])
 sims = {}
 for name, pkg in (("before", "torchrings_before"), ("after", "torchrings")):
-    params = import_module(pkg + ".config").model_params(cfg)[0]
-    state = import_module(pkg + ".state").RingState.from_state_dict(
-        ckpt["sim"]["state"]).replica(0)
+    params = import_module(pkg + ".config").model_params(cfg)
+    state = import_module(pkg + ".state").RingState.from_state_dict(ckpt["sim"]["state"])
+    if not every_replica:
+        params, state = params[0], state.replica(0)
     sim = import_module(pkg + ".simulation").Simulation(params, state, seed=3,
                                                          skin=skin_of[name], compile=True)
     sim.run(steps)  # compiles; the table's capacity settles
@@ -50,7 +54,8 @@ for r in range(rounds):
         if sim.step_pairs.capacity != cap:
             print(f"  round {r}: {k} capacity {cap} -> {sim.step_pairs.capacity} (compiled)")
 P = sims["after"].state.n_particles
-print(f"{path}: replica 0, {P} particles, {rounds} x {steps} steps each, skin {skin_of}, "
+which = "all replicas" if every_replica else "replica 0"
+print(f"{path}: {which}, {P} particles, {rounds} x {steps} steps each, skin {skin_of}, "
       f"{torch.get_num_threads()} thread(s)")
 for k, sim in sims.items():
     print(f"  {k:6s}: {rounds * steps * P / wall[k]:.3e} particle-steps/s, "
