@@ -197,8 +197,8 @@ class Simulation:
             nl.build(x, s.system, s.n_systems)
             sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
                             s.n_per_ring, s.types, same_ring, self._step_capacity)
-            if self.compiled:  # the compiled step: one compile for all overflow shapes
-                mark_levels_dynamic(sp)
+        if self.compiled:  # the compiled step: one compile for all overflow shapes
+            mark_levels_dynamic(sp)
         self.step_pairs = sp
         self._step_capacity = self.step_pairs.capacity
         if not self.compiled:

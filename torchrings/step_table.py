@@ -36,7 +36,8 @@ overflow levels' are dynamic):
 Only the rebuild syncs with the host (``L`` and the capacities are chosen there), as the
 eager build does. The compiled passes are shared per process; the count pass compiles
 once per ``(P, L)``, the stencil runs and the row pass once per ``P``, and the overflow
-fill, whose shapes are dynamic (:func:`mark_levels_dynamic`), once per ``P`` and word
+fill, whose shapes are dynamic (its columns and ranks are marked, as
+:func:`mark_levels_dynamic` marks the step's tables), once per ``P`` and word
 type (or twice, where a level is one slot deep). ``L`` is rounded up so that it rarely
 changes, and the capacities only grow while the table's layout stays
 (:func:`choose_capacity`).
@@ -400,7 +401,7 @@ def _fill_pass(words, tagged, first, start, inverse, cols, ranks, n: int) -> tor
     none): row ``k`` holds the particle's ``ranks[k]``-th kept candidate in run order
     (``ranks``: ``(K,)`` consecutive ranks in the words' dtype), or the sentinel ``P``.
     ``K`` and ``C`` are passed as shapes, not integers, so that they can stay dynamic
-    (:func:`mark_levels_dynamic`).
+    (:func:`compiled_step_pairs` marks them).
 
     The candidate lies in the first run whose cumulative bit count exceeds its rank;
     inside that run, its bit is found by binary lifting on prefix bit counts.
@@ -547,7 +548,7 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
         _maybe_dynamic(ranks, 0)
         table = fill(words, tagged, first, start, inverse, cols, ranks, n)
         levels.append(OverflowLevel(table, rows, slot))
-    return mark_levels_dynamic(StepPairs(main, tuple(levels), capacity))
+    return StepPairs(main, tuple(levels), capacity)
 
 
 def _maybe_dynamic(t: torch.Tensor, dim: int) -> None:
@@ -564,9 +565,11 @@ def mark_levels_dynamic(sp: StepPairs) -> StepPairs:
 
     These are the shapes that follow the neighbour counts: from a fresh lattice they
     grow at almost every rebuild of the first thousand steps, and with static shapes the
-    step and the fill pass recompiled at each growth (15 compiles, 330 of the first 343 s
-    of a 1000-ring run on one thread; ``benchmarks/RESULTS.md``, issue 19, eighth
-    session). Marked, each compiles once for every level shape; the main table
+    step and the fill pass recompiled at each growth (the first 1500 steps of a
+    1000-ring run on one thread: 21 graphs and 382 s, against 7 and 57 s marked;
+    ``benchmarks/RESULTS.md``, issue 19, eighth session). The simulation marks every
+    table its compiled step takes (:meth:`Simulation.rebuild_neighbors`, either build).
+    Marked, the step compiles once for all level shapes; the main table
     ``(K0, P)`` stays static (its layout rarely changes), so the pair loop that does
     most of the work keeps its constant trip counts.
     """
