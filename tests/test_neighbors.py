@@ -3,6 +3,7 @@ independent O(P^2) search; overflow; replicas kept apart."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -18,7 +19,7 @@ from conftest import (
 )
 
 import torchrings as tr
-from torchrings import ModelParams
+from torchrings import ModelParams, native
 from torchrings.neighbors import VerletList, brute_force_table, radius_table, table_sets
 from torchrings.state import regular_ring
 
@@ -97,20 +98,30 @@ def test_verlet_overflow_grows_capacity(dense_params, dense_state):
     assert_table_exact(vl.table, as_numpy(squeezed), vl.radius, dense_params.n)
 
 
-def test_simulation_overflow_after_compression_via_load_state_dict():
-    p = ModelParams(N=40)
-    sim = tr.Simulation(p, tr.init_state(p, seed=0), seed=0)
-    sim.run(3)
-    cap0 = sim.nlist.capacity
-    d = sim.state_dict()
-    d["state"]["positions"] = d["state"]["positions"] * 0.75  # a compressed system
-    sim.load_state_dict(d)  # the list comes back at its saved positions ...
-    assert sim.nlist.capacity == cap0
-    sim.step()  # ... and the compressed state, far from them, is rebuilt at once
-    assert sim.nlist.capacity > cap0
-    assert_table_exact(sim.nlist.table, as_numpy(sim.nlist.reference), sim.nlist.radius, p.n)
-    sim.run(5)
-    assert torch.isfinite(sim.state.positions).all()
+@pytest.mark.parametrize("table_build", ["eager", "native"])
+def test_simulation_overflow_after_compression_via_load_state_dict(table_build):
+    """Also where the step table is built in C (``torchrings.native``): the Verlet list's
+    own search is then made on demand (``ensure_pairs``), from the same positions."""
+    if table_build == "native" and not native.load():
+        pytest.skip("native table build unavailable")
+    with native.disabled() if table_build == "eager" else contextlib.nullcontext():
+        p = ModelParams(N=40)
+        sim = tr.Simulation(p, tr.init_state(p, seed=0), seed=0)
+        sim.run(3)
+        sim.nlist.ensure_pairs()
+        cap0 = sim.nlist.capacity
+        d = sim.state_dict()
+        d["state"]["positions"] = d["state"]["positions"] * 0.75  # a compressed system
+        sim.load_state_dict(d)  # the list comes back at its saved positions ...
+        sim.nlist.ensure_pairs()
+        assert sim.nlist.capacity == cap0
+        sim.step()  # ... and the compressed state, far from them, is rebuilt at once
+        sim.nlist.ensure_pairs()
+        assert sim.nlist.capacity > cap0
+        assert_table_exact(sim.nlist.table, as_numpy(sim.nlist.reference), sim.nlist.radius,
+                           p.n)
+        sim.run(5)
+        assert torch.isfinite(sim.state.positions).all()
 
 
 def test_verlet_list_exact_during_dense_run():

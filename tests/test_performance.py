@@ -29,6 +29,7 @@ def test_step_force_equals_public_forces_with_overflow():
     sim.rebuild_neighbors()
     want = tr.forces(s, p)
     nl = sim.nlist
+    nl.ensure_pairs()  # the table may have been built without the list's own search
     for cap in (None, (1, 1, 16), (1, 2, 16, 1, 16)):  # one and two overflow levels
         sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
                         p.n, s.types, p.sigma + nl.skin, cap, adapt=False)

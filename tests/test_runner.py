@@ -209,7 +209,9 @@ def test_identity_of_jobs_without_replica_seed_is_unchanged() -> None:
 def test_replica_seed_gives_common_starts(tmp_path: Path) -> None:
     """Replicas with the same ``replica_seed`` offset start from the same configuration
     and get the same noise: at equal parameters they stay equal, and equal to the seed
-    ``seed + offset`` run alone; a different offset gives a different start."""
+    ``seed + offset`` run alone (to rounding: the batch rebuilds its table when any
+    replica needs it, the single run on its own schedule, so their pair sums are added in
+    different orders); a different offset gives a different start."""
     common = ["seed=3", "replicas=3", "replica_seed=[2,2,3]", "replica_Lambda=[1.5,1.5,1.5]"]
     run([*SMALL, *common, "t_max=1", f"out={tmp_path / 'a'}"], cwd=tmp_path)
     run([*SMALL, "seed=5", "Lambda=1.5", "t_max=1", f"out={tmp_path / 'b'}"], cwd=tmp_path)
@@ -219,7 +221,8 @@ def test_replica_seed_gives_common_starts(tmp_path: Path) -> None:
     a, b = final_positions(job_a), final_positions(job_b)
     n = a.shape[0] // 3
     assert torch.equal(a[:n], a[n:2 * n])
-    assert torch.equal(a[:n], b)
+    assert torch.equal(a0[:n], torch.as_tensor(read_trajectory(job_b).positions[0]))
+    assert float((a[:n] - b).abs().max()) < 1e-9
     assert not torch.allclose(a0[:n], a0[2 * n:], atol=1.0)
     assert not torch.allclose(a[:n], a[2 * n:], atol=1.0)
 

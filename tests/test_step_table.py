@@ -3,11 +3,13 @@ build (``neighbor_pairs`` + ``step_pairs``): the same table, bit for bit."""
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 
 import torchrings as tr
-from torchrings import ModelParams, compile_options
+from torchrings import ModelParams, compile_options, native
 from torchrings.neighbors import VerletList, cell_runs
 from torchrings.step_table import (
     INDEX_MASK,
@@ -32,12 +34,28 @@ def _eager(state, params, capacity=None):
     return sp, nl
 
 
-def _compiled(state, params, capacity=None):
+#: The compiled build's two forms: its passes in C (``torchrings.native``, where this CPU
+#: runs them) and compiled torch.
+BUILDS = ["native", "torch"]
+
+
+def _build_form(build: str):
+    """A context in which :func:`compiled_step_pairs` runs the ``build`` form."""
+    if build == "torch":
+        return native.disabled()
+    if not native.load():
+        pytest.skip("native table build unavailable")
+    return contextlib.nullcontext()
+
+
+def _compiled(state, params, capacity=None, build="torch"):
     """The compiled build; a given ``capacity`` keeps its layout (``adapt=False``)."""
     nl = VerletList(cutoff=params.cutoff, skin=SKIN, ring_size=params.n)
-    return compiled_step_pairs(state.positions, state.system, state.n_systems, state.types,
-                               nl.radius, params.sigma + SKIN, capacity, nl.placement_margin,
-                               adapt=capacity is None)
+    with _build_form(build):
+        assert native.build_active(state.positions) == (build == "native")
+        return compiled_step_pairs(state.positions, state.system, state.n_systems,
+                                   state.types, nl.radius, params.sigma + SKIN, capacity,
+                                   nl.placement_margin, adapt=capacity is None)
 
 
 def _assert_same(a, b):
@@ -62,22 +80,25 @@ def test_run_length_rounds_and_refuses_overlong_runs():
     assert word_dtype(30) == torch.int32 and word_dtype(31) == torch.int64
 
 
-def test_equals_eager_build_on_a_running_dense_system():
+@pytest.mark.parametrize("build", BUILDS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_equals_eager_build_on_a_running_dense_system(build, dtype):
     """After 60 steps of a 120-ring system (deformed rings, overlaps, the wall): the same
     slots in the same order, the same overflow columns, the same capacities; also with a
-    forced tiny main part (almost everything in the overflow)."""
+    forced tiny main part (almost everything in the overflow). Both forms of the
+    compiled build, in both precisions."""
     p = ModelParams(N=120, Lambda=10.0)
-    sim = tr.Simulation(p, tr.init_state(p, seed=4), seed=4)
+    sim = tr.Simulation(p, tr.init_state(p, seed=4, dtype=dtype), seed=4)
     sim.run(60)
     s = sim.state
     want, nl = _eager(s, p)
     assert nl.counts.max() > want.capacity[0]  # the overflow part is used
-    _assert_same(_compiled(s, p), want)
+    _assert_same(_compiled(s, p, build=build), want)
     for forced in ((2, 4, 16), (2, 2, 16, 3, 16)):  # one level, two levels
         tiny = _eager(s, p, forced)[0]
         assert tiny.capacity[0] == 2 and len(tiny.levels) == (len(forced) - 1) // 2
         assert int(((tiny.levels[-1].table & INDEX_MASK) < tiny.main.shape[1]).sum()) > 0
-        _assert_same(_compiled(s, p, forced), tiny)
+        _assert_same(_compiled(s, p, forced, build), tiny)
 
 
 def test_choose_capacity_splits_a_long_tail_into_two_levels():
@@ -106,18 +127,19 @@ def test_choose_capacity_splits_a_long_tail_into_two_levels():
     assert choose_capacity(torch.tensor([7] * 5000 + [8] * 5000), None) == (8, 2, 16)
 
 
-def test_equals_eager_build_for_replicas_and_wide_words():
+@pytest.mark.parametrize("build", BUILDS)
+def test_equals_eager_build_for_replicas_and_wide_words(build):
     """Three replicas (placed apart, never neighbours), and a compressed copy whose runs
     exceed 30 candidates (int64 words); a crushed copy beyond 62 is refused (None)."""
     p = ModelParams(N=40)
     st = tr.init_state(p, seed=1, replicas=3)
-    _assert_same(_compiled(st, p), _eager(st, p)[0])
+    _assert_same(_compiled(st, p, build=build), _eager(st, p)[0])
     one = tr.init_state(p, seed=2)
     dense = _scaled(one, 0.45)
     radius = p.cutoff + SKIN
     assert 30 < run_length(cell_runs(dense.positions.reshape(-1, 2), radius)[4]) <= 62
-    _assert_same(_compiled(dense, p), _eager(dense, p)[0])
-    assert _compiled(_scaled(one, 0.05), p) is None
+    _assert_same(_compiled(dense, p, build=build), _eager(dense, p)[0])
+    assert _compiled(_scaled(one, 0.05), p, build=build) is None
 
 
 def test_compiled_stencil_runs_follow_a_changing_cell_grid_without_recompiling():

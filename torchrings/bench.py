@@ -20,8 +20,10 @@ rebuild time is part of the step time; a segment in which the step table's capac
 says so, ``capacity_changed``: it includes a recompilation when the table's layout
 changed), peak memory (before any
 statistics), the width K0 of the step table's main part and the mean number of neighbours
-in the step table, and the compile time. The JSON also
-records the machine, the thread count, the torch version and the git commit.
+in the step table, the compile time and the pair loop the step ran (``native``: the C
+loop of :mod:`torchrings.native`, float32 on AVX2 CPUs; ``torch``; set
+``TORCHRINGS_NATIVE=0`` to time the torch one). The JSON also records the machine, the
+thread count, the torch version and the git commit.
 
 Examples::
 
@@ -151,6 +153,7 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
+    from . import native
     from .params import ModelParams
     from .simulation import DEFAULT_SKIN, Simulation
     from .state import RingState
@@ -235,6 +238,7 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
         "skin": sim.nlist.skin, "first_step_s": first_step_s,
         "peak_rss_mib": peak, "rss_after_import_mib": rss_import,
         "segments": segments, "threads": torch.get_num_threads(),
+        "pair_loop": native.pair_loop_name(sim.state.positions),
         "finite": bool(torch.isfinite(sim.state.positions).all()),
     })
     if device.startswith("cuda"):
@@ -264,12 +268,13 @@ def _fmt_row(r: dict[str, Any]) -> str:
             f"{r['particle_steps_per_s']:>11.3e} {r['ms_per_step']:>9.3f} "
             f"{r['rebuilds_per_step']:>8.4f} {r['rebuild_ms']:>9.2f} "
             f"{100 * r['rebuild_fraction']:>6.1f}% {r['capacity_K']:>3} "
-            f"{r['mean_neighbours']:>5.2f} {mem:>8.0f} {r['first_step_s']:>7.1f}")
+            f"{r['mean_neighbours']:>5.2f} {mem:>8.0f} {r['first_step_s']:>7.1f} "
+            f"{r.get('pair_loop', '-'):>6}")
 
 
 HEADER = (f"{'device':>6} {'N':>7} {'B':>3} {'dtype':>8} {'mode':>9} {'p-steps/s':>11} "
           f"{'ms/step':>9} {'reb/step':>8} {'reb ms':>9} {'reb %':>7} {'K':>3} "
-          f"{'nbrs':>5} {'peakMiB':>8} {'first s':>7}")
+          f"{'nbrs':>5} {'peakMiB':>8} {'first s':>7} {'pairs':>6}")
 
 
 def _parse_list(s: str, kind=str) -> list:

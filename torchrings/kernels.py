@@ -7,7 +7,11 @@ term); these kernels compute the same sum in one pass over the narrow step table
 both (``docs/adding_a_term.md``).
 
 - :func:`pair_block`: the pair loop of the compiled step (all particles at once);
-- :func:`_eager_pairs`: the same loop for the eager step (blocks of particles, in place);
+- :func:`table_sums`: one table's pair loop, by :func:`torchrings.native.pair_sums` (the
+  same sums in C with hardware gathers, float32 on AVX2 CPUs, eager and compiled) where
+  it is active, else by :func:`pair_block`;
+- :func:`_eager_pairs`: the torch loop for the eager step (blocks of particles, in place),
+  where the native one is not active;
 - :func:`step_force_planes`: pair loop, tension, wall, bonds and area; called by
   :func:`torchrings.integrate.fused_step`.
 
@@ -22,6 +26,7 @@ from typing import NamedTuple
 
 import torch
 
+from . import native
 from .forces import SENTINEL_COORD, Coefficients
 from .neighbors import take
 from .step_table import StepPairs, unpack_slots
@@ -87,6 +92,24 @@ def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.T
     return fx, fy, n1, n_all
 
 
+def table_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
+               rows: torch.Tensor | None, k: StepConstants
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`pair_block` of the columns of one table: ``(K, Q)`` packed slots whose
+    column ``c`` is particle ``rows[c]`` (an overflow level) or ``c`` (``rows`` None, the
+    main table). By :func:`torchrings.native.pair_sums` where
+    :func:`torchrings.native.active` (equal bit for bit to :func:`pair_block` compiled),
+    else by :func:`pair_block`."""
+    if native.active(xs):
+        out = native.pair_sums(xs, ys, table, rows, [k.eps_c, k.eps_adh, k.inv_sigma,
+                                                     k.sigma2, k.l_adh2, k.l_Lambda2])
+        return out[0], out[1], out[2], out[3]
+    if rows is None:
+        Q = table.shape[1]
+        return pair_block(xs, ys, xs[:Q], ys[:Q], table, k)
+    return pair_block(xs, ys, take(xs, rows), take(ys, rows), table, k)
+
+
 def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: StepConstants
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`pair_block` over the eager blocks of ``sp``, with fewer, in-place ops."""
@@ -133,7 +156,8 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     ``sp`` is :meth:`StepPairs.tensors` (all particles at once: the form for
     ``torch.compile``) or a :class:`StepPairs` prepared with
     :meth:`StepPairs.prepare_eager` (blocks of particles, so that the temporaries stay
-    in cache). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
+    in cache; where the native pair loop is active it takes the tensors instead, see
+    :func:`table_sums`). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
     Lambda_{aM}`` of each ring.
 
     The coordinates are copied once into contiguous planes laid out as
@@ -150,14 +174,16 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     xb = torch.cat([pad, x[..., 0].reshape(-1), sentinel, pad])
     yb = torch.cat([pad, x[..., 1].reshape(-1), sentinel, pad])
     xs, ys = xb[n:], yb[n:]  # (P + 1 + n,): particle i at i, the sentinel at P
-    if isinstance(sp, StepPairs):  # eager: blocks of particles, then the overflow columns
+    if isinstance(sp, StepPairs) and not native.active(x):  # eager torch: blocks, levels
         fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
     else:  # all at once (the form for torch.compile): main, then the overflow levels
-        fx, fy, n1, na = pair_block(xs, ys, xs[:P], ys[:P], sp[0], k)
+        if isinstance(sp, StepPairs):
+            sp = sp.tensors()
+        fx, fy, n1, na = table_sums(xs, ys, sp[0], None, k)
         zero = fx.new_zeros(1)
         for i in range(1, len(sp), 3):
             table, rows, slot = sp[i:i + 3]
-            ox, oy, o1, oa = pair_block(xs, ys, take(xs, rows), take(ys, rows), table, k)
+            ox, oy, o1, oa = table_sums(xs, ys, table, rows, k)
             fx = fx + take(torch.cat([ox, zero]), slot)
             fy = fy + take(torch.cat([oy, zero]), slot)
             n1 = n1 + take(torch.cat([o1, zero]), slot)

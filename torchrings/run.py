@@ -27,7 +27,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from . import config as C
-from . import stopsignals
+from . import native, stopsignals
 from .io.atomic import (
     OutputError,
     atomic_write,
@@ -447,9 +447,9 @@ class Job:
         ckpt = self._load()
         self._write_hydra_files()
         sim = self._simulation(ckpt)
-        log.info("device %s, %s, %d torch threads, %d replica(s) of %d rings",
+        log.info("device %s, %s, %d torch threads, %d replica(s) of %d rings, %s pair loop",
                  sim.state.device, cfg["dtype"], torch.get_num_threads(), sim.state.n_systems,
-                 self.params[0].N)
+                 self.params[0].N, native.pair_loop_name(sim.state.positions))
         start = sim.state.step
         self.config_yaml = OmegaConf.to_yaml(OmegaConf.create(cfg))
         if ckpt is not None:

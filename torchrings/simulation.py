@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import torch
 
-from . import compile_options
+from . import compile_options, native
 from .forces import (
     Coefficients,
     PairData,
@@ -62,7 +62,9 @@ class Simulation:
 
     A run is a pure function of (parameters, seed, initial state): the rotational
     noise of replica b comes from its own ``torch.Generator`` seeded with ``seed + b``
-    (or ``seed[b]`` for a list), so a batched replica equals the same system run alone.
+    (or ``seed[b]`` for a list), so a batched replica equals the same system run alone
+    (its noise bit for bit; its positions to rounding, as a batch rebuilds its table when
+    any replica needs it).
 
     Args:
         params: one :class:`ModelParams`, or one per replica (they may differ only in
@@ -119,6 +121,8 @@ class Simulation:
         self.seeds = seeds
         self.generators = [torch.Generator(device=state.device).manual_seed(s) for s in seeds]
         self.compiled = bool(compile)
+        if state.device.type == "cpu":
+            native.load()  # the C pair loop and table build (built once), where they run
         self._step_fn: Callable = compiled_step() if compile else fused_step
         self._block = 0 if compile else EAGER_BLOCK
         self._k = step_constants(self.coeffs)
@@ -152,7 +156,8 @@ class Simulation:
 
         Derived from :attr:`step_pairs` by gathers, without a search: it lacks only the
         same-ring pairs beyond ``sigma + skin``, which no term acts on. The full Verlet
-        list is ``sim.nlist`` (``sim.nlist.ensure_pairs()`` searches it in compiled mode).
+        list is ``sim.nlist`` (``sim.nlist.ensure_pairs()`` searches it where the table was
+        built without it: compiled mode, or the C build of :mod:`torchrings.native`).
         """
         if self._pairs is None and self.step_pairs is not None:
             self._pairs = self.step_pairs.pair_data()
@@ -188,9 +193,13 @@ class Simulation:
             self._step_capacity, self._table_skin = None, nl.skin
         same_ring = same_ring_range(self.params) + nl.skin
         sp = None
-        if self.compiled:  # two compiled passes; None when too dense for them
+        # two compiled (or C) passes; None when too dense for them. The eager step uses
+        # them where they run in C (torchrings.native), else the eager build: the same
+        # table bit for bit either way
+        if self.compiled or native.build_active(x):
             sp = compiled_step_pairs(x, s.system, s.n_systems, s.types, nl.radius,
-                                     same_ring, self._step_capacity, nl.placement_margin)
+                                     same_ring, self._step_capacity, nl.placement_margin,
+                                     compile_runs=self.compiled)
         if sp is not None:
             nl.mark_built(x, s.system, s.n_systems)
         else:
@@ -201,8 +210,6 @@ class Simulation:
             mark_levels_dynamic(sp)
         self.step_pairs = sp
         self._step_capacity = self.step_pairs.capacity
-        if not self.compiled:
-            self.step_pairs.prepare_eager(self._block, self.coeffs.eps_adh, s.dtype)
         self._pairs = None
 
     def _maybe_rebuild(self) -> None:
@@ -229,6 +236,8 @@ class Simulation:
         self._maybe_rebuild()
         s = self.state
         sp = self.step_pairs.tensors() if self.compiled else self.step_pairs
+        if not self.compiled and sp.blocks is None and not native.active(s.positions):
+            sp.prepare_eager(self._block, self.coeffs.eps_adh, s.dtype)  # the torch loop's
         nl = self.nlist
         x, theta, d2 = self._step_fn(s.positions, s.theta, self._noise(), nl.reference,
                                      sp, self._lam_rows, self._v0, self._noise_r, self._k)

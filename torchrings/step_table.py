@@ -52,7 +52,7 @@ from typing import NamedTuple
 
 import torch
 
-from . import compile_options
+from . import compile_options, native
 from .forces import PairData
 from .neighbors import (
     CELLS_PER_CUTOFF,
@@ -379,8 +379,11 @@ def _candidates(sx, sy, tagged, first, start, length, n: int, cut2: float, same2
     bonded = (gap == 1) | (gap == n - 1)
     me = cand == torch.arange(P, device=sx.device, dtype=torch.int32)
     # one threshold per candidate, so that r2 is used once and stays in a register
-    # (two uses made inductor write the (ROWS, L, P) r2 to memory and read it back)
-    limit = torch.where(same, torch.where(me | bonded, -1.0, min(same2, cut2)), cut2)
+    # (two uses made inductor write the (ROWS, L, P) r2 to memory and read it back); the
+    # thresholds in the coordinates' dtype (Python floats would make them float32, and a
+    # float64 build would then cut at a rounded radius, unlike the eager build)
+    cut, inner = sx.new_full((), cut2), sx.new_full((), min(same2, cut2))
+    limit = torch.where(same, torch.where(me | bonded, -1.0, inner), cut)
     return valid & (r2 <= limit), b
 
 
@@ -509,11 +512,13 @@ def run_length(length: torch.Tensor) -> int | None:
 def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
                         types: torch.Tensor, radius: float, same_ring_radius: float,
                         capacity: tuple[int, ...] | None, margin: float,
-                        adapt: bool = True) -> StepPairs | None:
+                        adapt: bool = True, compile_runs: bool = True) -> StepPairs | None:
     """:class:`StepPairs` of ``(R, n, 2)`` positions, equal to
     ``step_pairs(*neighbor_pairs(...))`` (replicas placed ``margin`` apart; ``adapt`` as
     there), or None when the packing is too dense for one word per run (the caller then
-    builds eagerly)."""
+    builds eagerly). The count and fill passes run in C where
+    :func:`torchrings.native.build_active` (the eager step uses this build only then,
+    with ``compile_runs=False``: the stencil runs eager, nothing compiled)."""
     R, n, _ = positions.shape
     P = R * n
     if P >= 1 << INDEX_BITS:
@@ -522,7 +527,8 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     if n_systems > 1:
         pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
     check_finite(pts)
-    order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius, _compiled_runs)
+    order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius,
+                                             _compiled_runs if compile_runs else stencil_runs)
     L = run_length(length)
     if L is None:
         return None
@@ -530,6 +536,18 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     tagged = order | ((types == 1).index_select(0, ring_s).to(torch.int32) << TAG_BIT)
     first = ring_s * n
     cut2, same2 = float(radius) ** 2, float(same_ring_radius) ** 2
+    if native.build_active(sx):  # the same two passes in C (torchrings.native)
+        words, counts = native.table_count(sx, sy, tagged, first, start, length, n, cut2,
+                                           same2)
+        capacity = choose_capacity(counts, capacity, adapt=adapt)
+        shapes = level_shapes(capacity)
+        columns = [overflow_columns(counts, first_slot, Q) for first_slot, _, Q in shapes]
+        main, tables = native.table_fill(words, start, tagged, first, n, capacity[0],
+                                         [(*shape, slot) for shape, (_, slot)
+                                          in zip(shapes, columns, strict=True)])
+        levels = [OverflowLevel(table, rows, slot)
+                  for table, (rows, slot) in zip(tables, columns, strict=True)]
+        return StepPairs(main, tuple(levels), capacity)
     words, counts = _compiled("count", _count_pass)(sx, sy, tagged, first, start, length,
                                                     n, cut2, same2, L)
     capacity = choose_capacity(counts, capacity, adapt=adapt)

@@ -1,0 +1,192 @@
+"""The native pair loop (:mod:`torchrings.native`): equal bit for bit to the torch loop it
+replaces, on every table shape the step uses, eager and compiled, and refused on bad
+input. Skipped where this CPU cannot run it (no AVX2, no C compiler)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torchrings as tr
+from torchrings import ModelParams, native
+from torchrings.kernels import pair_block, step_force
+from torchrings.neighbors import take
+from torchrings.step_table import StepPairs, step_pairs
+
+pytestmark = pytest.mark.skipif(not native.load(), reason="native pair loop unavailable")
+
+CONSTANTS = ("eps_c", "eps_adh", "inv_sigma", "sigma2", "l_adh2", "l_Lambda2")
+
+
+def _dense(N: int = 105, steps: int = 40, seed: int = 5) -> tr.Simulation:
+    """A deformed, dense float32 system with its step table built."""
+    p = ModelParams(N=N, Lambda=10.0)
+    sim = tr.Simulation(p, tr.init_state(p, seed=seed, dtype=torch.float32), seed=seed)
+    sim.run(steps)
+    sim.rebuild_neighbors()
+    return sim
+
+
+def _planes(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    sentinel = x.new_full((1,), 1e6)
+    return (torch.cat([x[..., 0].reshape(-1), sentinel]),
+            torch.cat([x[..., 1].reshape(-1), sentinel]))
+
+
+def _cases(sim: tr.Simulation, xs: torch.Tensor, ys: torch.Tensor):
+    """(table, rows, own x, own y) of the main table and of each overflow level."""
+    sp = sim.step_pairs
+    P = sp.main.shape[1]
+    yield sp.main, None, xs[:P], ys[:P]
+    for level in sp.levels:
+        yield level.table, level.rows, take(xs, level.rows), take(ys, level.rows)
+
+
+@pytest.mark.parametrize("capacity", [None, (2, 2, 16), (1, 2, 24, 2, 16)])
+def test_pair_sums_equal_the_compiled_torch_loop_bit_for_bit(capacity):
+    """On the main table and one or two overflow levels (most slots in the levels when
+    the main part is forced narrow), and on the levels cut to a column count that is not
+    a multiple of 8 (so that the kernel's lane-by-lane tail runs with and without
+    ``rows``), the C loop gives inductor's sums exactly, and the eager torch loop's to
+    float32 rounding."""
+    sim = _dense()
+    s, nl, p = sim.state, sim.nlist, sim.params
+    nl.ensure_pairs()  # the C build leaves the list's own search for later
+    sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles, p.n,
+                    s.types, p.sigma + nl.skin, capacity, adapt=False)
+    sim.step_pairs = sp
+    xs, ys = _planes(s.positions)
+    k = sim._k
+    compiled = torch.compile(pair_block, dynamic=False)
+    constants = [getattr(k, name) for name in CONSTANTS]
+    tails, contacts, cases = 0, 0.0, 0
+    cut = [(t[:, :-3], r[:-3], x[:-3], y[:-3]) for t, r, x, y in _cases(sim, xs, ys)
+           if r is not None]  # overflow columns come in 16s: a tail with rows too
+    for table, rows, px, py in [*_cases(sim, xs, ys), *cut]:
+        tails += table.shape[1] % 8 != 0
+        cases += 1
+        got = native.pair_sums(xs, ys, table, rows, constants)
+        want = torch.stack(compiled(xs, ys, px, py, table, k))
+        eager = torch.stack(pair_block(xs, ys, px, py, table, k))
+        assert torch.equal(got, want)
+        assert float((got - eager).abs().max()) <= 1e-5 * float(eager.abs().max())
+        contacts += float(got[3].sum())
+    assert cases == 1 + 2 * len(sp.levels) and contacts > 0  # real contacts were summed
+    assert tails > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_step_with_the_native_loops_runs_the_torch_trajectory_bit_for_bit(dtype):
+    """A compiled run (rebuilds and growing levels included) is the same with the C
+    loops and without them, position for position; so a run resumed on either continues
+    the other bit for bit. In float64 only the table build is C (the pair loop is the
+    float32 one)."""
+    p = ModelParams(N=105, Lambda=10.0)  # not 130: test_step_table must compile that first
+    start = _dense().state.to(dtype=dtype)
+    with native.disabled():
+        plain = tr.Simulation(p, start, seed=1, compile=True)
+        plain.run(60)
+    fast = tr.Simulation(p, start, seed=1, compile=True)
+    assert native.build_active(fast.state.positions)
+    assert native.active(fast.state.positions) == (dtype == torch.float32)
+    fast.run(60)
+    assert plain.nlist.n_builds > 1
+    assert torch.equal(plain.state.positions, fast.state.positions)
+    assert torch.equal(plain.state.theta, fast.state.theta)
+
+
+def test_eager_step_with_the_native_loop_gives_the_public_forces():
+    """The eager step takes the table's tensors through the C loop; its total force is
+    the registry's (``tr.forces``) to float32 rounding, as the torch blocks' is."""
+    sim = _dense()
+    s = sim.state
+    want = tr.forces(s.to(dtype=torch.float64), sim.params).to(torch.float32)
+    sp = sim.step_pairs
+    got = step_force(s.positions, sp, sim._lam_rows, sim._k)
+    with native.disabled():
+        blocks = step_force(s.positions, StepPairs.from_tensors(sp.tensors()).prepare_eager(
+            256, sim.params.eps_adh, s.dtype), sim._lam_rows, sim._k)
+    scale = float(want.abs().max())
+    assert float((got - want).abs().max()) < 1e-4 * scale
+    assert float((blocks - want).abs().max()) < 1e-4 * scale
+
+
+def test_pair_sums_refuses_wrong_input_and_has_a_consistent_fake():
+    sim = _dense(N=40, steps=5)
+    xs, ys = _planes(sim.state.positions)
+    table = sim.step_pairs.main
+    constants = [getattr(sim._k, name) for name in CONSTANTS]
+    with pytest.raises(TypeError, match="xs must be a CPU torch.float32"):
+        native.pair_sums(xs.double(), ys, table, None, constants)
+    with pytest.raises(TypeError, match="table must be a CPU torch.int32"):
+        native.pair_sums(xs, ys, table.long(), None, constants)
+    with pytest.raises(ValueError, match="rows must be"):
+        native.pair_sums(xs, ys, table, torch.zeros(3, dtype=torch.int64), constants)
+    torch.library.opcheck(native.pair_sums, (xs, ys, table, None, constants))
+
+
+def test_native_loop_is_active_only_for_float32_on_cpu_and_can_be_turned_off():
+    x32 = torch.zeros(3, dtype=torch.float32)
+    assert native.active(x32)
+    assert not native.active(x32.double())
+    with native.disabled():
+        assert not native.active(x32)
+    assert native.active(x32)
+
+
+def test_build_goes_to_the_cache_folder_once(tmp_path, monkeypatch):
+    """The kernel is compiled into ``$TORCHRINGS_CACHE_DIR`` under a name keyed by its
+    source and flags, and a second build reuses the file."""
+    monkeypatch.setenv("TORCHRINGS_CACHE_DIR", str(tmp_path))
+    native._build()
+    built = list(tmp_path.glob("pair_sums_*.so"))
+    assert len(built) == 1
+    mtime = built[0].stat().st_mtime_ns
+    native._build()
+    assert [f.stat().st_mtime_ns for f in tmp_path.glob("pair_sums_*.so")] == [mtime]
+    assert not [f for f in tmp_path.iterdir() if f.is_dir()]  # no build folder left
+
+
+def test_a_pair_term_added_to_the_torch_loop_only_turns_the_native_one_off(monkeypatch,
+                                                                         caplog):
+    """A user who adds a pair term to ``kernels.pair_block`` and not to the C loop gets
+    the torch loop and a warning that says why, not a step without the term: the
+    fingerprint of the mirrored code catches the edit, and the numeric check a C loop
+    that disagrees with it."""
+    from torchrings import kernels
+
+    original = kernels.pair_block
+
+    def pair_block(xs, ys, px, py, pk, k):  # the old loop plus a new (made-up) pair term
+        fx, fy, n1, na = original(xs, ys, px, py, pk, k)
+        return fx + 0.5 * n1, fy, n1, na
+
+    monkeypatch.setattr(kernels, "pair_block", pair_block)
+    reason = native._self_check()
+    assert "torchrings.kernels.pair_block" in reason and "changed (fingerprint" in reason
+    monkeypatch.setattr(native, "MIRRORED", native.fingerprint())  # C "updated", but wrong
+    assert "disagrees with pair_block" in native._self_check()
+    monkeypatch.setattr(native, "_tried", False)
+    monkeypatch.setattr(native, "_loaded", False)
+    with caplog.at_level("WARNING", logger="torchrings"):
+        assert not native.load()
+    assert "native pair loop not used" in caplog.text
+    assert not native.active(torch.zeros(2))
+
+
+def test_an_edited_keep_rule_turns_the_native_table_build_off(monkeypatch):
+    """The fingerprint covers the table build's keep rule too: an edit to
+    ``step_table._candidates`` leaves the build (and the pair loop) to torch."""
+    from torchrings import step_table
+
+    original = step_table._candidates
+
+    def _candidates(*args):  # e.g. a new exclusion rule
+        return original(*args)
+
+    monkeypatch.setattr(step_table, "_candidates", _candidates)
+    assert native.fingerprint() != native.MIRRORED
+    monkeypatch.setattr(native, "_tried", False)
+    monkeypatch.setattr(native, "_loaded", False)
+    assert not native.load()
+    assert not native.build_active(torch.zeros(2))

@@ -1,0 +1,531 @@
+"""The step's hot loops in hand-written C: the pair loop (x86 AVX2, float32, CPU) and the
+step table's build (CPU, float32 and float64).
+
+**The pair loop.** The compiled step's pair loop (:func:`torchrings.kernels.pair_block`)
+gathers two coordinates per slot of the step table. Inductor's C++ code gathers lane by
+lane through a stack buffer; the AVX2 ``vgatherdps`` instruction does it in one. On the
+development host (AMD EPYC, AVX2, 1 thread) the main table's loop takes 2.0 ms where
+inductor's takes 4.1 ms for 9 x 10^5 slots, and the results are equal bit for bit: the
+same IEEE operations lane by lane, in the same order, no contraction to FMA.
+:func:`pair_sums` is a ``torch.library`` custom op, so that the compiled step calls it
+from its graph as an extern kernel and fuses the rest around it; the eager step calls it
+directly. It is used where :func:`active` holds: float32 tensors on the CPU, a CPU with
+AVX2, the kernel built and checked.
+
+**The table build.** :func:`table_count` and :func:`table_fill` are the count and fill
+passes of :func:`torchrings.step_table.compiled_step_pairs` (the keep bits of each
+particle's stencil runs, then its neighbours in run order), one plain C loop over the
+particles each, in place of the compiled count pass, the ``K0`` row pops and the
+overflow fills. Integer results: the same table bit for bit. Used where
+:func:`build_active` holds (the CPU, float32 or float64), by the compiled step and also
+by the eager one, which then builds its table the same way and searches the Verlet list
+itself only on demand.
+
+Figures: ``benchmarks/RESULTS.md``, issue 19, ninth session.
+
+:func:`load` builds the C once (with the C compiler, ``$CC`` or ``cc``, about a second)
+into the cache folder ``$TORCHRINGS_CACHE_DIR`` (default ``~/.cache/torchrings``), keyed
+by a hash of the source and flags, and checks it: the code it mirrors must be unchanged
+(:data:`MIRRORED`), and the pair loop must agree with ``pair_block`` on a test table.
+``TORCHRINGS_NATIVE=0`` turns all of it off (the step then runs inductor's or eager
+torch's code: the same trajectories bit for bit when compiled, the same forces to
+rounding when eager); so does :func:`disabled` (tests, A/B benchmarks).
+"""
+
+from __future__ import annotations
+
+import ast
+import ctypes
+import hashlib
+import inspect
+import io
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import tokenize
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger("torchrings")
+
+#: The kernel. ``pair_sums`` fills ``out`` (4, Q): ``sum coef (x_k - x_i)``, the same in
+#: y, the type-1 and the all-other-ring contact counts of each column, exactly as
+#: :func:`torchrings.kernels.pair_block` computes them (per lane: the same operations in
+#: the same order as inductor's AVX2 code, including its NaN-propagating ``maximum`` and
+#: ``rsqrt = 1 / sqrt``), with ``rows`` (or the column itself when NULL) the particle
+#: whose own coordinates a column uses.
+SOURCE = r"""
+#include <immintrin.h>
+#include <math.h>
+#include <stdint.h>
+
+static inline float scalar_max(float a, float b) {
+  return (a != a || b != b) ? NAN : (a > b ? a : b);
+}
+
+void pair_sums(const float* xs, const float* ys, const int32_t* pk, const int64_t* rows,
+               int64_t K, int64_t Q, float eps_c, float eps_adh, float inv_s, float s2,
+               float la2, float lL2, int64_t threads, float* out) {
+  float* fx = out;
+  float* fy = out + Q;
+  float* n1 = out + 2 * Q;
+  float* na = out + 3 * Q;
+  const int64_t nvec = Q / 8;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t v = 0; v < nvec; ++v) {
+    const int64_t c = 8 * v;
+    const __m256i mask = _mm256_set1_epi32(536870911);
+    const __m256 vs2 = _mm256_set1_ps(s2), vla2 = _mm256_set1_ps(la2);
+    const __m256 vlL2 = _mm256_set1_ps(lL2), veps_c = _mm256_set1_ps(eps_c);
+    const __m256 veps_adh = _mm256_set1_ps(eps_adh), vinv = _mm256_set1_ps(inv_s);
+    const __m256 tiny = _mm256_set1_ps(1e-30f), one = _mm256_set1_ps(1.0f);
+    const __m256i izero = _mm256_setzero_si256(), itwo = _mm256_set1_epi32(2);
+    __m256 px, py;
+    if (rows) {
+      __m256i r = _mm256_setr_epi32((int)rows[c], (int)rows[c + 1], (int)rows[c + 2],
+                                    (int)rows[c + 3], (int)rows[c + 4], (int)rows[c + 5],
+                                    (int)rows[c + 6], (int)rows[c + 7]);
+      px = _mm256_i32gather_ps(xs, r, 4);
+      py = _mm256_i32gather_ps(ys, r, 4);
+    } else {
+      px = _mm256_loadu_ps(xs + c);
+      py = _mm256_loadu_ps(ys + c);
+    }
+    __m256 a0 = _mm256_setzero_ps(), a1 = a0, a2 = a0, a3 = a0;
+    for (int64_t k = 0; k < K; ++k) {
+      __m256i p = _mm256_loadu_si256((const __m256i*)(pk + k * Q + c));
+      __m256i idx = _mm256_and_si256(p, mask);
+      __m256i code = _mm256_srai_epi32(p, 29);
+      __m256 gx = _mm256_sub_ps(_mm256_i32gather_ps(xs, idx, 4), px);
+      __m256 gy = _mm256_sub_ps(_mm256_i32gather_ps(ys, idx, 4), py);
+      __m256 r2 = _mm256_add_ps(_mm256_mul_ps(gx, gx), _mm256_mul_ps(gy, gy));
+      __m256 other = _mm256_castsi256_ps(_mm256_cmpgt_epi32(code, izero));
+      __m256 adh = _mm256_and_ps(other, _mm256_cmp_ps(r2, vla2, _CMP_LE_OQ));
+      __m256 w = _mm256_mul_ps(_mm256_and_ps(adh, one), veps_adh);
+      w = _mm256_blendv_ps(w, veps_c, _mm256_cmp_ps(r2, vs2, _CMP_LE_OQ));
+      __m256 rc = _mm256_or_ps(_mm256_max_ps(r2, tiny), _mm256_cmp_ps(r2, tiny, _CMP_UNORD_Q));
+      __m256 rs = _mm256_div_ps(one, _mm256_sqrt_ps(rc));
+      __m256 coef = _mm256_mul_ps(w, _mm256_sub_ps(rs, vinv));
+      a0 = _mm256_add_ps(a0, _mm256_mul_ps(coef, gx));
+      a1 = _mm256_add_ps(a1, _mm256_mul_ps(coef, gy));
+      __m256 cont = _mm256_and_ps(_mm256_and_ps(other, _mm256_cmp_ps(r2, vlL2, _CMP_LE_OQ)), one);
+      a2 = _mm256_add_ps(a2, cont);
+      __m256 t1 = _mm256_castsi256_ps(_mm256_cmpeq_epi32(code, itwo));
+      a3 = _mm256_add_ps(a3, _mm256_and_ps(t1, cont));
+    }
+    _mm256_storeu_ps(fx + c, a0);
+    _mm256_storeu_ps(fy + c, a1);
+    _mm256_storeu_ps(n1 + c, a3);
+    _mm256_storeu_ps(na + c, a2);
+  }
+  for (int64_t c = 8 * nvec; c < Q; ++c) { /* the last columns, lane by lane */
+    const int64_t own = rows ? rows[c] : c;
+    const float px = xs[own], py = ys[own];
+    float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, a3 = 0.0f;
+    for (int64_t k = 0; k < K; ++k) {
+      const int32_t p = pk[k * Q + c];
+      const int32_t idx = p & 536870911, code = p >> 29;
+      const float gx = xs[idx] - px, gy = ys[idx] - py;
+      const float r2 = gx * gx + gy * gy;
+      const int other = code > 0;
+      const float w = r2 <= s2 ? eps_c : (float)(other && r2 <= la2) * eps_adh;
+      const float coef = w * (1.0f / sqrtf(scalar_max(r2, 1e-30f)) - inv_s);
+      a0 = a0 + coef * gx;
+      a1 = a1 + coef * gy;
+      const float cont = (float)(other && r2 <= lL2);
+      a2 = a2 + cont;
+      a3 = a3 + (code == 2 ? cont : 0.0f);
+    }
+    fx[c] = a0;
+    fy[c] = a1;
+    n1[c] = a3;
+    na[c] = a2;
+  }
+}
+
+/* The step table's build (torchrings.step_table.compiled_step_pairs), in two passes over
+   the cell-sorted particles p: table_count keeps the candidates of each stencil run as
+   the bits of one word (words[r * P + p]) and counts each particle's neighbours
+   (counts[i], original index i); table_fill writes each particle's kept candidates in run
+   order into the main table (slots 0 .. K0 - 1, column i) and into its column of each
+   overflow level. The keep rule is step_table._candidates' and the slots are
+   _pop_lowest's and _fill_pass's, bit for bit. REAL is float or double. */
+#define TABLE_KERNELS(SUFFIX, REAL)                                                     \
+void table_count_##SUFFIX(const REAL* sx, const REAL* sy, const int32_t* tagged,        \
+                          const int32_t* first, const int32_t* start,                   \
+                          const int32_t* length, int64_t P, int64_t n, REAL cut2,       \
+                          REAL same2, int64_t threads, int64_t* words, int64_t* counts) { \
+  const REAL inner = same2 < cut2 ? same2 : cut2;                                       \
+  _Pragma("omp parallel for if (threads > 1) num_threads(threads) schedule(static)")    \
+  for (int64_t p = 0; p < P; ++p) {                                                     \
+    const int32_t i = tagged[p] & 1073741823, f = first[p];                             \
+    const REAL x = sx[p], y = sy[p];                                                    \
+    int64_t total = 0;                                                                  \
+    for (int r = 0; r < 5; ++r) {                                                       \
+      const int32_t s = start[r * P + p], len = length[r * P + p];                      \
+      int64_t w = 0;                                                                    \
+      for (int32_t b = 0; b < len; ++b) {                                               \
+        const int32_t c = s + b;                                                        \
+        const REAL dx = sx[c] - x, dy = sy[c] - y;                                      \
+        const REAL r2 = dx * dx + dy * dy;                                              \
+        const int32_t j = tagged[c] & 1073741823;                                       \
+        const int same = j >= f && j < f + n;                                           \
+        const int32_t gap = j > i ? j - i : i - j;                                      \
+        const int bonded = gap == 1 || gap == n - 1;                                    \
+        const REAL limit = same ? ((c == p || bonded) ? (REAL)-1.0 : inner) : cut2;     \
+        if (r2 <= limit) w |= (int64_t)1 << b;                                          \
+      }                                                                                 \
+      words[r * P + p] = w;                                                             \
+      total += __builtin_popcountll((unsigned long long)w);                             \
+    }                                                                                   \
+    counts[i] = total;                                                                  \
+  }                                                                                     \
+}
+TABLE_KERNELS(f32, float)
+TABLE_KERNELS(f64, double)
+
+void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagged,
+                const int32_t* first, int64_t P, int64_t n, int64_t K0, int32_t* main_,
+                int64_t levels, const int64_t* level_start, const int64_t* level_K,
+                const int64_t* level_Q, int32_t* const* level_table,
+                const int64_t* const* level_slot, int64_t threads) {
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t p = 0; p < P; ++p) {
+    const int32_t i = tagged[p] & 1073741823, f = first[p];
+    int64_t k = 0;
+    for (int r = 0; r < 5; ++r) {
+      int64_t w = words[r * P + p];
+      const int32_t s = start[r * P + p];
+      while (w) {
+        const int b = __builtin_ctzll((unsigned long long)w);
+        w &= w - 1;
+        const int32_t tj = tagged[s + b], j = tj & 1073741823;
+        const int32_t other = j < f || j >= f + n;
+        const int32_t code = other + (other && (tj >> 30) > 0);
+        const int32_t slot = j | (code << 29);
+        if (k < K0) {
+          main_[k * P + i] = slot;
+        } else {
+          for (int64_t l = 0; l < levels; ++l) {
+            const int64_t rank = k - level_start[l];
+            const int64_t col = level_slot[l][i];
+            if (rank >= 0 && rank < level_K[l] && col < level_Q[l]) {
+              level_table[l][rank * level_Q[l] + col] = slot;
+            }
+          }
+        }
+        ++k;
+      }
+    }
+  }
+}
+"""
+
+#: Compiler flags: AVX2 (no ``-march=native``, so that a cache folder shared by the
+#: nodes of a cluster holds code every AVX2 node runs), no FMA contraction and no fast
+#: math, so that the arithmetic is inductor's, operation by operation.
+FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-shared",
+         "-fPIC", "-std=c11")
+
+#: Fingerprint (:func:`fingerprint`) of the torch code :data:`SOURCE` mirrors:
+#: :func:`torchrings.kernels.pair_block`, :func:`torchrings.step_table.unpack_slots` with
+#: the slot codes, and the table build's passes (:func:`torchrings.step_table._candidates`,
+#: ``_count_pass``, ``_pop_lowest``, ``_fill_pass``: the keep rule, the counts, the slot
+#: order).
+#: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
+#: (with a warning) until the C has the term too and this line the new value: so a new
+#: pair term is never silently left out of the step.
+MIRRORED = "4085c25dd21de92f:3549480e459ff81b:35bab0b260a8bba3"
+
+#: Seconds allowed for the compiler (a hung compiler must not hang a run).
+COMPILE_TIMEOUT = 120
+
+_lib: ctypes.CDLL | None = None
+_tried = False
+#: Plain flags (``torch.compile`` guards them when it traces :func:`active`).
+_loaded = False
+_enabled = os.environ.get("TORCHRINGS_NATIVE", "1") != "0"
+
+
+def cache_dir() -> Path:
+    """Where the built kernel is kept: ``$TORCHRINGS_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/torchrings`` or ``~/.cache/torchrings``."""
+    if os.environ.get("TORCHRINGS_CACHE_DIR"):
+        return Path(os.environ["TORCHRINGS_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "torchrings"
+
+
+def cpu_has_avx2() -> bool:
+    """Whether this CPU runs the kernel (x86 with AVX2, as inductor detects it)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    from .compile_options import vector_isas
+
+    return "avx2" in vector_isas()
+
+
+def _build(folder: Path | None = None) -> ctypes.CDLL:
+    """Compile :data:`SOURCE` into ``folder`` (default :func:`cache_dir`; a private
+    temporary folder where that is not writable) once per source, flags and compiler
+    version, atomically (the jobs of a multirun may race), and load it. Keep the cache
+    folder private: whatever ``.so`` of the expected name it holds is loaded."""
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise RuntimeError("no C compiler (set CC)")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True,
+                             timeout=COMPILE_TIMEOUT).stdout.split("\n")[0]
+    key = hashlib.sha256("\0".join((SOURCE, cc, version, *FLAGS)).encode()).hexdigest()[:16]
+    folder = cache_dir() if folder is None else folder
+    target = folder / f"pair_sums_{key}.so"
+    if not target.exists():
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp_parent = tempfile.mkdtemp(dir=folder)
+        except OSError:  # not writable: build in a private temporary folder instead
+            folder = Path(tempfile.mkdtemp(prefix="torchrings-native-"))
+            target, tmp_parent = folder / target.name, tempfile.mkdtemp(dir=folder)
+        try:
+            src = Path(tmp_parent) / "pair_sums.c"
+            src.write_text(SOURCE)
+            out = Path(tmp_parent) / target.name
+            done = subprocess.run([cc, *FLAGS, str(src), "-o", str(out)],
+                                  capture_output=True, text=True, timeout=COMPILE_TIMEOUT)
+            if done.returncode != 0:
+                raise RuntimeError(f"{cc} failed: {done.stderr.strip()[:2000]}")
+            os.replace(out, target)
+        finally:
+            shutil.rmtree(tmp_parent, ignore_errors=True)
+    lib = ctypes.CDLL(str(target))
+    f = ctypes.c_float
+    lib.pair_sums.argtypes = ([ctypes.c_void_p] * 4 + [ctypes.c_int64] * 2 + [f] * 6
+                              + [ctypes.c_int64, ctypes.c_void_p])
+    lib.pair_sums.restype = None
+    vp, i64 = ctypes.c_void_p, ctypes.c_int64
+    for name, real in (("table_count_f32", ctypes.c_float), ("table_count_f64", ctypes.c_double)):
+        getattr(lib, name).argtypes = [vp] * 6 + [i64] * 2 + [real] * 2 + [i64, vp, vp]
+        getattr(lib, name).restype = None
+    lib.table_fill.argtypes = [vp] * 4 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64]
+    lib.table_fill.restype = None
+    return lib
+
+
+def _tokens(fn: Callable) -> str:
+    """``fn``'s source as tokens, without its docstring, comments and layout."""
+    src = inspect.getsource(fn)
+    doc = ast.get_docstring(ast.parse(src.lstrip()).body[0], clean=False)
+    skip = {tokenize.COMMENT, tokenize.NL, tokenize.NEWLINE, tokenize.INDENT,
+            tokenize.DEDENT, tokenize.ENDMARKER}
+    return " ".join(t.string for t in tokenize.generate_tokens(io.StringIO(src).readline)
+                    if t.type not in skip and not (t.type == tokenize.STRING and doc
+                                                   and ast.literal_eval(t.string) == doc))
+
+
+def fingerprint() -> str:
+    """The fingerprint of the code the C loops mirror (see :data:`MIRRORED`): the pair
+    loop and the slot layout, then the table build's keep rule and slot order."""
+    from . import kernels
+    from . import step_table as st
+
+    def digest(*parts: object) -> str:
+        text = " | ".join(_tokens(p) if callable(p) else repr(p) for p in parts)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    codes = (st.INDEX_BITS, st.CODE_SAME, st.CODE_TYPE2, st.CODE_TYPE1)
+    return ":".join((digest(kernels.pair_block), digest(st.unpack_slots, codes),
+                     digest(st._candidates, st._count_pass, st._pop_lowest, st._fill_pass,
+                            st.TAG_BIT, st.ROWS)))
+
+
+def _self_check() -> str | None:
+    """Why the loaded kernel may not be used, or None: the code it mirrors changed, or
+    it disagrees with eager :func:`torchrings.kernels.pair_block` on a random table (both
+    kinds of column, all three slot codes, close and far pairs and the sentinel)."""
+    from .forces import coefficients
+    from .kernels import pair_block, step_constants
+    from .params import ModelParams
+
+    try:
+        now = fingerprint()
+    except (OSError, TypeError, SyntaxError) as err:  # no source to read
+        return f"cannot read the torch pair loop's source ({err})"
+    if now != MIRRORED:
+        return (f"torchrings.kernels.pair_block, the slot codes or the table build's keep "
+                f"rule changed (fingerprint {now}, the C mirrors {MIRRORED}): add the change "
+                f"to native.SOURCE and set native.MIRRORED, or set TORCHRINGS_NATIVE=0")
+    k = step_constants(coefficients(ModelParams(), 1, torch.device("cpu"), torch.float32))
+    gen = torch.Generator().manual_seed(0)
+    P, K = 45, 4
+    xs = torch.cat([torch.rand(P, generator=gen) * 3.0, torch.tensor([1e6])])
+    ys = torch.cat([torch.rand(P, generator=gen) * 3.0, torch.tensor([1e6])])
+    idx = torch.randint(0, P + 1, (K, P), generator=gen, dtype=torch.int32)
+    table = idx | (torch.randint(0, 3, (K, P), generator=gen, dtype=torch.int32) << 29)
+    rows = torch.randint(0, P + 1, (P,), generator=gen)
+    consts = [k.eps_c, k.eps_adh, k.inv_sigma, k.sigma2, k.l_adh2, k.l_Lambda2]
+    for r, px, py in ((None, xs[:P], ys[:P]), (rows, xs[rows], ys[rows])):
+        got = pair_sums(xs, ys, table, r, consts)
+        want = torch.stack(pair_block(xs, ys, px, py, table, k))
+        err = float(((got - want).abs().amax(1) / want.abs().amax(1).clamp(min=1.0)).max())
+        if not err <= 1e-5:
+            return f"the C loop disagrees with pair_block on a test table (error {err:.2e})"
+    return None
+
+
+def load() -> bool:
+    """Build and load the kernel if this CPU can run it (once per process); whether it is
+    loaded. A failed build is logged once and the step keeps inductor's loop."""
+    global _lib, _tried, _loaded
+    if not _tried and _enabled:
+        _tried = True
+        if cpu_has_avx2():
+            try:
+                _lib = _build()
+            except (OSError, RuntimeError, subprocess.SubprocessError) as err:
+                log.warning("native pair loop not built (%s); using the torch one", err)
+            why = None if _lib is None else _self_check()
+            if why is not None:
+                log.warning("native pair loop not used: %s", why)
+            _loaded = _lib is not None and why is None
+    return _loaded
+
+
+def active(x: torch.Tensor) -> bool:
+    """Whether the step's pair loop on tensors like ``x`` runs :func:`pair_sums`: loaded
+    (:func:`load`), enabled, float32, CPU. Read while ``torch.compile`` traces the step,
+    so a change recompiles it (dynamo guards the flags)."""
+    return _enabled and _loaded and x.dtype == torch.float32 and x.device.type == "cpu"
+
+
+def pair_loop_name(x: torch.Tensor) -> str:
+    """Which pair loop the step runs on tensors like ``x``: ``"native"`` (this module's)
+    or ``"torch"`` (inductor's when compiled, eager torch's else); for logs and
+    benchmark records."""
+    return "native" if active(x) else "torch"
+
+
+@contextmanager
+def disabled() -> Iterator[None]:
+    """Run the torch pair loop inside the block (tests, A/B benchmarks)."""
+    global _enabled
+    old, _enabled = _enabled, False
+    try:
+        yield
+    finally:
+        _enabled = old
+
+
+@torch.library.custom_op("torchrings::pair_sums", mutates_args=())
+def pair_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
+              rows: torch.Tensor | None, constants: list[float]) -> torch.Tensor:
+    """:func:`torchrings.kernels.pair_block` over one table, in C: ``(4, Q)`` rows
+    ``fx, fy, n1, n_all`` for the ``(K, Q)`` packed slots ``table``.
+
+    ``xs, ys``: float32 coordinate planes, the sentinel at index ``P``; ``rows``:
+    ``(Q,)`` int64 particle of each column (the overflow levels), or None for the main
+    table (column ``c`` is particle ``c``); ``constants``: ``eps_c, eps_adh, 1/sigma,
+    sigma^2, l_adh^2, l_Lambda^2``.
+    """
+    if _lib is None:
+        raise RuntimeError("torchrings.native.pair_sums: the kernel is not loaded (load())")
+    for name, t, dtype in (("xs", xs, torch.float32), ("ys", ys, torch.float32),
+                           ("table", table, torch.int32)):
+        if t.dtype != dtype or t.device.type != "cpu":
+            raise TypeError(f"pair_sums: {name} must be a CPU {dtype} tensor, got "
+                            f"{t.dtype} on {t.device}")
+    xs, ys, table = xs.contiguous(), ys.contiguous(), table.contiguous()
+    K, Q = table.shape
+    if rows is not None:
+        if rows.shape != (Q,) or rows.dtype != torch.int64:
+            raise ValueError(f"pair_sums: rows must be ({Q},) int64, got "
+                             f"{tuple(rows.shape)} {rows.dtype}")
+        rows = rows.contiguous()
+    out = torch.empty(4, Q, dtype=torch.float32)
+    _lib.pair_sums(xs.data_ptr(), ys.data_ptr(), table.data_ptr(),
+                   None if rows is None else rows.data_ptr(), K, Q, *constants,
+                   torch.get_num_threads(), out.data_ptr())
+    return out
+
+
+@pair_sums.register_fake
+def _pair_sums_fake(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
+                    rows: torch.Tensor | None, constants: list[float]) -> torch.Tensor:
+    return xs.new_empty(4, table.shape[1])
+
+
+# ---------------------------------------------------------------------- the table build
+def build_active(x: torch.Tensor) -> bool:
+    """Whether the compiled step table's build on coordinates like ``x`` runs
+    :func:`table_count` and :func:`table_fill`: loaded, enabled, CPU, float32 or
+    float64 (integer results: the same table as the torch passes, bit for bit)."""
+    return (_enabled and _loaded and x.device.type == "cpu"
+            and x.dtype in (torch.float32, torch.float64))
+
+
+def _ptr(t: torch.Tensor, dtype: torch.dtype, name: str) -> int:
+    """``t``'s data pointer, after checking what the C reads it as."""
+    if t.dtype != dtype or t.device.type != "cpu" or not t.is_contiguous():
+        raise TypeError(f"native table build: {name} must be a contiguous CPU {dtype} "
+                        f"tensor, got {t.dtype} on {t.device}"
+                        f"{'' if t.is_contiguous() else ', not contiguous'}")
+    return t.data_ptr()
+
+
+def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,
+                first: torch.Tensor, start: torch.Tensor, length: torch.Tensor, n: int,
+                cut2: float, same2: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(words, counts)`` of :func:`torchrings.step_table._count_pass` (the keep bits of
+    each particle's stencil runs, ``(ROWS, P)``, here always int64, and the neighbours of
+    each particle in original order, ``(P,)`` int64), in C."""
+    P = sx.shape[0]
+    if sx.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"native table build: sx must be float32 or float64, got {sx.dtype}")
+    if start.shape != (5, P) or length.shape != (5, P):
+        raise ValueError(f"native table build: start and length must be (5, {P})")
+    words = torch.empty(start.shape, dtype=torch.int64)
+    counts = torch.empty(P, dtype=torch.int64)
+    kernel = _lib.table_count_f32 if sx.dtype == torch.float32 else _lib.table_count_f64
+    i32 = torch.int32
+    kernel(_ptr(sx, sx.dtype, "sx"), _ptr(sy, sx.dtype, "sy"), _ptr(tagged, i32, "tagged"),
+           _ptr(first, i32, "first"), _ptr(start, i32, "start"),
+           _ptr(length, i32, "length"), P, n, cut2, same2, torch.get_num_threads(),
+           words.data_ptr(), counts.data_ptr())
+    return words, counts
+
+
+def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
+               first: torch.Tensor, n: int, K0: int,
+               levels: list[tuple[int, int, int, torch.Tensor]]
+               ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The main table ``(K0, P)`` and each overflow level's table ``(K, Q)`` from
+    :func:`table_count`'s words, as :func:`torchrings.step_table._main_rows` and
+    :func:`~torchrings.step_table._fill_pass` fill them. ``levels``: ``(first_slot, K, Q,
+    slot)`` per level, ``slot`` the ``(P,)`` int64 column of each particle (``Q`` =
+    none), as :func:`torchrings.step_table.overflow_columns` gives it."""
+    P = tagged.shape[0]
+    main = torch.full((K0, P), P, dtype=torch.int32)
+    tables = [torch.full((K, Q), P, dtype=torch.int32) for _, K, Q, _ in levels]
+    slots = [slot.contiguous() for *_, slot in levels]
+    for slot in slots:
+        _ptr(slot, torch.int64, "slot")
+        if slot.shape != (P,):
+            raise ValueError(f"native table build: slot must be ({P},)")
+
+    def arr(ctype, values):
+        return (ctype * max(1, len(values)))(*values)
+
+    i64 = ctypes.c_int64
+    i32 = torch.int32
+    _lib.table_fill(_ptr(words, torch.int64, "words"), _ptr(start, i32, "start"),
+                    _ptr(tagged, i32, "tagged"), _ptr(first, i32, "first"), P, n, K0,
+                    main.data_ptr(), len(levels), arr(i64, [lv[0] for lv in levels]),
+                    arr(i64, [lv[1] for lv in levels]), arr(i64, [lv[2] for lv in levels]),
+                    arr(ctypes.c_void_p, [t.data_ptr() for t in tables]),
+                    arr(ctypes.c_void_p, [s.data_ptr() for s in slots]),
+                    torch.get_num_threads())
+    return main, tables
