@@ -123,6 +123,12 @@ def test_pair_sums_refuses_wrong_input_and_has_a_consistent_fake():
     with pytest.raises(ValueError, match="rows must be"):
         native.pair_sums(xs, ys, table, torch.zeros(3, dtype=torch.int64), constants)
     torch.library.opcheck(native.pair_sums, (xs, ys, table, None, constants))
+    sp = sim.step_pairs
+    levels = ([lv.table for lv in sp.levels], [lv.rows for lv in sp.levels],
+              [lv.slot for lv in sp.levels])
+    torch.library.opcheck(native.step_pair_sums, (xs, ys, table, *levels, constants))
+    with pytest.raises(ValueError, match="one table, rows and slot per level"):
+        native.step_pair_sums(xs, ys, table, levels[0], levels[1][:0], levels[2], constants)
 
 
 def test_native_loop_is_active_only_for_float32_on_cpu_and_can_be_turned_off():
@@ -190,3 +196,32 @@ def test_an_edited_keep_rule_turns_the_native_table_build_off(monkeypatch):
     monkeypatch.setattr(native, "_loaded", False)
     assert not native.load()
     assert not native.build_active(torch.zeros(2))
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.45])
+def test_vectorized_count_pass_equals_the_scalar_one(monkeypatch, scale):
+    """The float32 count pass, 8 particles a vector, gives the scalar loop's table: on a
+    dense running system (particle count not a multiple of 8: the scalar tail) and on a
+    compressed one whose runs hold more than 32 candidates (the words' upper half)."""
+    from dataclasses import replace
+
+    from torchrings.neighbors import VerletList, cell_runs
+    from torchrings.step_table import compiled_step_pairs, run_length
+
+    sim = _dense(N=105)
+    s = replace(sim.state, positions=sim.state.positions * scale)
+    p = sim.params
+    nl = VerletList(cutoff=p.cutoff, skin=1.0, ring_size=p.n)
+    assert s.n_particles % 8 != 0
+    if scale < 1:
+        assert run_length(cell_runs(s.positions.reshape(-1, 2), nl.radius)[4]) > 32
+    tables = {}
+    for form in ("scalar", "avx2"):
+        monkeypatch.setattr(native, "_count_form", form)
+        tables[form] = compiled_step_pairs(s.positions, s.system, s.n_systems, s.types,
+                                           nl.radius, p.sigma + 1.0, None,
+                                           nl.placement_margin, compile_runs=False)
+    a, b = tables["scalar"], tables["avx2"]
+    assert a.capacity == b.capacity
+    assert all(torch.equal(x, y) for x, y in zip(a.tensors(), b.tensors(), strict=True))
+    assert int(((a.main & 0x1FFFFFFF) < s.n_particles).sum()) > s.n_particles  # real pairs

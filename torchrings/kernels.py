@@ -9,7 +9,8 @@ both (``docs/adding_a_term.md``).
 - :func:`pair_block`: the pair loop of the compiled step (all particles at once);
 - :func:`table_sums`: one table's pair loop, by :func:`torchrings.native.pair_sums` (the
   same sums in C with hardware gathers, float32 on AVX2 CPUs, eager and compiled) where
-  it is active, else by :func:`pair_block`;
+  it is active, else by :func:`pair_block`; :func:`step_force_planes` calls
+  :func:`torchrings.native.step_pair_sums` for the whole table where it is active;
 - :func:`_eager_pairs`: the torch loop for the eager step (blocks of particles, in place),
   where the native one is not active;
 - :func:`step_force_planes`: pair loop, tension, wall, bonds and area; called by
@@ -92,6 +93,11 @@ def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.T
     return fx, fy, n1, n_all
 
 
+def native_constants(k: StepConstants) -> list[float]:
+    """The constants of :func:`torchrings.native.pair_sums`, in its order."""
+    return [k.eps_c, k.eps_adh, k.inv_sigma, k.sigma2, k.l_adh2, k.l_Lambda2]
+
+
 def table_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
                rows: torch.Tensor | None, k: StepConstants
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -101,8 +107,7 @@ def table_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
     :func:`torchrings.native.active` (equal bit for bit to :func:`pair_block` compiled),
     else by :func:`pair_block`."""
     if native.active(xs):
-        out = native.pair_sums(xs, ys, table, rows, [k.eps_c, k.eps_adh, k.inv_sigma,
-                                                     k.sigma2, k.l_adh2, k.l_Lambda2])
+        out = native.pair_sums(xs, ys, table, rows, native_constants(k))
         return out[0], out[1], out[2], out[3]
     if rows is None:
         Q = table.shape[1]
@@ -179,15 +184,20 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     else:  # all at once (the form for torch.compile): main, then the overflow levels
         if isinstance(sp, StepPairs):
             sp = sp.tensors()
-        fx, fy, n1, na = table_sums(xs, ys, sp[0], None, k)
-        zero = fx.new_zeros(1)
-        for i in range(1, len(sp), 3):
-            table, rows, slot = sp[i:i + 3]
-            ox, oy, o1, oa = table_sums(xs, ys, table, rows, k)
-            fx = fx + take(torch.cat([ox, zero]), slot)
-            fy = fy + take(torch.cat([oy, zero]), slot)
-            n1 = n1 + take(torch.cat([o1, zero]), slot)
-            na = na + take(torch.cat([oa, zero]), slot)
+        if native.active(xs):  # the whole table in one C call, the same sums
+            out = native.step_pair_sums(xs, ys, sp[0], list(sp[1::3]), list(sp[2::3]),
+                                        list(sp[3::3]), native_constants(k))
+            fx, fy, n1, na = out[0], out[1], out[2], out[3]
+        else:
+            fx, fy, n1, na = table_sums(xs, ys, sp[0], None, k)
+            zero = fx.new_zeros(1)
+            for i in range(1, len(sp), 3):
+                table, rows, slot = sp[i:i + 3]
+                ox, oy, o1, oa = table_sums(xs, ys, table, rows, k)
+                fx = fx + take(torch.cat([ox, zero]), slot)
+                fy = fy + take(torch.cat([oy, zero]), slot)
+                n1 = n1 + take(torch.cat([o1, zero]), slot)
+                na = na + take(torch.cat([oa, zero]), slot)
     fx, fy, n1, na = fx.view(R, n), fy.view(R, n), n1.view(R, n), na.view(R, n)
 
     def shifted(plane: torch.Tensor, offset: int) -> torch.Tensor:  # plane[i + offset]

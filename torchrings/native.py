@@ -1,5 +1,5 @@
 """The step's hot loops in hand-written C: the pair loop (x86 AVX2, float32, CPU) and the
-step table's build (CPU, float32 and float64).
+step table's build (x86 AVX2, float32 and float64, CPU).
 
 **The pair loop.** The compiled step's pair loop (:func:`torchrings.kernels.pair_block`)
 gathers two coordinates per slot of the step table. Inductor's C++ code gathers lane by
@@ -7,19 +7,20 @@ lane through a stack buffer; the AVX2 ``vgatherdps`` instruction does it in one.
 development host (AMD EPYC, AVX2, 1 thread) the main table's loop takes 2.0 ms where
 inductor's takes 4.1 ms for 9 x 10^5 slots, and the results are equal bit for bit: the
 same IEEE operations lane by lane, in the same order, no contraction to FMA.
-:func:`pair_sums` is a ``torch.library`` custom op, so that the compiled step calls it
-from its graph as an extern kernel and fuses the rest around it; the eager step calls it
-directly. It is used where :func:`active` holds: float32 tensors on the CPU, a CPU with
-AVX2, the kernel built and checked.
+:func:`step_pair_sums` (the whole table: main part, overflow levels and their add-back,
+in one call) and :func:`pair_sums` (one table) are ``torch.library`` custom ops, so that
+the compiled step calls them from its graph as extern kernels and fuses the rest around
+them; the eager step calls them directly. They are used where :func:`active` holds:
+float32 tensors on the CPU, a CPU with AVX2, the kernel built and checked.
 
 **The table build.** :func:`table_count` and :func:`table_fill` are the count and fill
 passes of :func:`torchrings.step_table.compiled_step_pairs` (the keep bits of each
-particle's stencil runs, then its neighbours in run order), one plain C loop over the
-particles each, in place of the compiled count pass, the ``K0`` row pops and the
-overflow fills. Integer results: the same table bit for bit. Used where
-:func:`build_active` holds (the CPU, float32 or float64), by the compiled step and also
-by the eager one, which then builds its table the same way and searches the Verlet list
-itself only on demand.
+particle's stencil runs, then its neighbours in run order), one C loop over the
+particles each (the float32 count pass 8 particles a vector, with hardware gathers), in
+place of the compiled count pass, the ``K0`` row pops and the overflow fills. Integer
+results: the same table bit for bit. Used where :func:`build_active` holds (the CPU,
+float32 or float64), by the compiled step and also by the eager one, which then builds
+its table the same way and searches the Verlet list itself only on demand.
 
 Figures: ``benchmarks/RESULTS.md``, issue 19, ninth session.
 
@@ -149,6 +150,32 @@ void pair_sums(const float* xs, const float* ys, const int32_t* pk, const int64_
   }
 }
 
+/* The whole table: the main part's sums (column c = particle c), then each overflow
+   level's, added back through its slot as kernels.step_force_planes adds them (level by
+   level, +0.0 for a particle without a column). scratch holds 4 Q floats of the widest
+   level. */
+void step_pair_sums(const float* xs, const float* ys, const int32_t* main_pk, int64_t K0,
+                    int64_t P, int64_t levels, const int32_t* const* level_pk,
+                    const int64_t* level_K, const int64_t* level_Q,
+                    const int64_t* const* level_rows, const int64_t* const* level_slot,
+                    float eps_c, float eps_adh, float inv_s, float s2, float la2, float lL2,
+                    int64_t threads, float* out, float* scratch) {
+  pair_sums(xs, ys, main_pk, 0, K0, P, eps_c, eps_adh, inv_s, s2, la2, lL2, threads, out);
+  for (int64_t l = 0; l < levels; ++l) {
+    const int64_t Q = level_Q[l];
+    const int64_t* slot = level_slot[l];
+    pair_sums(xs, ys, level_pk[l], level_rows[l], level_K[l], Q, eps_c, eps_adh, inv_s, s2,
+              la2, lL2, threads, scratch);
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+    for (int64_t i = 0; i < P; ++i) {
+      const int64_t c = slot[i];
+      for (int q = 0; q < 4; ++q) {
+        out[q * P + i] = out[q * P + i] + (c < Q ? scratch[q * Q + c] : 0.0f);
+      }
+    }
+  }
+}
+
 /* The step table's build (torchrings.step_table.compiled_step_pairs), in two passes over
    the cell-sorted particles p: table_count keeps the candidates of each stencil run as
    the bits of one word (words[r * P + p]) and counts each particle's neighbours
@@ -190,14 +217,119 @@ void table_count_##SUFFIX(const REAL* sx, const REAL* sy, const int32_t* tagged,
 TABLE_KERNELS(f32, float)
 TABLE_KERNELS(f64, double)
 
+/* table_count_f32 with 8 sorted particles per AVX2 vector (hardware gathers of the
+   candidates' coordinates and tags); the same words and counts, bit for bit. */
+void table_count_avx2(const float* sx, const float* sy, const int32_t* tagged,
+                      const int32_t* first, const int32_t* start, const int32_t* length,
+                      int64_t P, int64_t n, float cut2, float same2, int64_t threads,
+                      int64_t* words, int64_t* counts) {
+  const float inner = same2 < cut2 ? same2 : cut2;
+  const int64_t nvec = P / 8;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t v = 0; v < nvec; ++v) {
+    const int64_t p0 = 8 * v;
+    const __m256i tag_mask = _mm256_set1_epi32(1073741823);
+    const __m256i one_i = _mm256_set1_epi32(1), nm1 = _mm256_set1_epi32((int32_t)n - 1);
+    const __m256i vn = _mm256_set1_epi32((int32_t)n);
+    const __m256 vcut = _mm256_set1_ps(cut2), vinner = _mm256_set1_ps(inner);
+    const __m256 vneg = _mm256_set1_ps(-1.0f);
+    const __m256i pv = _mm256_add_epi32(_mm256_set1_epi32((int32_t)p0),
+                                        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+    const __m256 x = _mm256_loadu_ps(sx + p0), y = _mm256_loadu_ps(sy + p0);
+    const __m256i i = _mm256_and_si256(_mm256_loadu_si256((const __m256i*)(tagged + p0)),
+                                       tag_mask);
+    const __m256i f = _mm256_loadu_si256((const __m256i*)(first + p0));
+    const __m256i fn = _mm256_add_epi32(f, vn);
+    int64_t total[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+    for (int r = 0; r < 5; ++r) {
+      const __m256i s = _mm256_loadu_si256((const __m256i*)(start + r * P + p0));
+      const __m256i len = _mm256_loadu_si256((const __m256i*)(length + r * P + p0));
+      int32_t lens[8];
+      _mm256_storeu_si256((__m256i*)lens, len);
+      int32_t longest = 0;
+      for (int l = 0; l < 8; ++l) longest = lens[l] > longest ? lens[l] : longest;
+      __m256i lo = _mm256_setzero_si256(), hi = _mm256_setzero_si256();
+      for (int32_t b = 0; b < longest; ++b) {
+        const __m256i vb = _mm256_set1_epi32(b);
+        const __m256i valid = _mm256_cmpgt_epi32(len, vb);
+        const __m256i c = _mm256_blendv_epi8(pv, _mm256_add_epi32(s, vb), valid);
+        const __m256 dx = _mm256_sub_ps(_mm256_i32gather_ps(sx, c, 4), x);
+        const __m256 dy = _mm256_sub_ps(_mm256_i32gather_ps(sy, c, 4), y);
+        const __m256 r2 = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
+        const __m256i j = _mm256_and_si256(_mm256_i32gather_epi32(tagged, c, 4), tag_mask);
+        const __m256i same = _mm256_andnot_si256(_mm256_cmpgt_epi32(f, j),
+                                                 _mm256_cmpgt_epi32(fn, j));
+        const __m256i gap = _mm256_abs_epi32(_mm256_sub_epi32(j, i));
+        const __m256i excluded = _mm256_or_si256(
+            _mm256_cmpeq_epi32(c, pv),
+            _mm256_or_si256(_mm256_cmpeq_epi32(gap, one_i), _mm256_cmpeq_epi32(gap, nm1)));
+        const __m256 limit = _mm256_blendv_ps(
+            vcut, _mm256_blendv_ps(vinner, vneg, _mm256_castsi256_ps(excluded)),
+            _mm256_castsi256_ps(same));
+        const __m256i keep = _mm256_and_si256(
+            valid, _mm256_castps_si256(_mm256_cmp_ps(r2, limit, _CMP_LE_OQ)));
+        const __m256i bit = _mm256_set1_epi32((int32_t)(1u << (b & 31)));
+        if (b < 32) {
+          lo = _mm256_or_si256(lo, _mm256_and_si256(keep, bit));
+        } else {
+          hi = _mm256_or_si256(hi, _mm256_and_si256(keep, bit));
+        }
+      }
+      uint32_t l32[8], h32[8];
+      _mm256_storeu_si256((__m256i*)l32, lo);
+      _mm256_storeu_si256((__m256i*)h32, hi);
+      for (int l = 0; l < 8; ++l) {
+        const int64_t w = (int64_t)(((uint64_t)h32[l] << 32) | l32[l]);
+        words[r * P + p0 + l] = w;
+        total[l] += __builtin_popcountll((unsigned long long)w);
+      }
+    }
+    int32_t is[8];
+    _mm256_storeu_si256((__m256i*)is, i);
+    for (int l = 0; l < 8; ++l) counts[is[l]] = total[l];
+  }
+  if (8 * nvec < P) { /* the last particles: the scalar pass on them */
+    const int64_t p0 = 8 * nvec;
+    for (int64_t p = p0; p < P; ++p) {
+      const int32_t i = tagged[p] & 1073741823, f = first[p];
+      const float x = sx[p], y = sy[p];
+      int64_t total = 0;
+      for (int r = 0; r < 5; ++r) {
+        const int32_t s = start[r * P + p], len = length[r * P + p];
+        int64_t w = 0;
+        for (int32_t b = 0; b < len; ++b) {
+          const int32_t c = s + b;
+          const float dx = sx[c] - x, dy = sy[c] - y;
+          const float r2 = dx * dx + dy * dy;
+          const int32_t j = tagged[c] & 1073741823;
+          const int same = j >= f && j < f + n;
+          const int32_t gap = j > i ? j - i : i - j;
+          const int bonded = gap == 1 || gap == n - 1;
+          const float limit = same ? ((c == p || bonded) ? -1.0f : inner) : cut2;
+          if (r2 <= limit) w |= (int64_t)1 << b;
+        }
+        words[r * P + p] = w;
+        total += __builtin_popcountll((unsigned long long)w);
+      }
+      counts[i] = total;
+    }
+  }
+}
+
 void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagged,
                 const int32_t* first, int64_t P, int64_t n, int64_t K0, int32_t* main_,
                 int64_t levels, const int64_t* level_start, const int64_t* level_K,
                 const int64_t* level_Q, int32_t* const* level_table,
-                const int64_t* const* level_slot, int64_t threads) {
+                const int64_t* const* level_slot, int64_t threads, int32_t* inverse) {
+  /* particle i's sorted position, so that the main table is written row by row in
+     original order, sentinels included (measured no slower than the sorted order with
+     scattered writes, or than a sorted pass followed by a permutation) */
 #pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
-  for (int64_t p = 0; p < P; ++p) {
-    const int32_t i = tagged[p] & 1073741823, f = first[p];
+  for (int64_t p = 0; p < P; ++p) inverse[tagged[p] & 1073741823] = (int32_t)p;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t i = 0; i < P; ++i) {
+    const int64_t p = inverse[i];
+    const int32_t f = first[p];
     int64_t k = 0;
     for (int r = 0; r < 5; ++r) {
       int64_t w = words[r * P + p];
@@ -223,6 +355,7 @@ void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagge
         ++k;
       }
     }
+    for (; k < K0; ++k) main_[k * P + i] = (int32_t)P; /* the sentinel */
   }
 }
 """
@@ -242,6 +375,10 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
 #: (with a warning) until the C has the term too and this line the new value: so a new
 #: pair term is never silently left out of the step.
 MIRRORED = "4085c25dd21de92f:3549480e459ff81b:35bab0b260a8bba3"
+
+#: The float32 count pass: ``"avx2"`` (8 particles a vector) or ``"scalar"`` (the
+#: reference loop; tests compare the two).
+_count_form = "avx2"
 
 #: Seconds allowed for the compiler (a hung compiler must not hang a run).
 COMPILE_TIMEOUT = 120
@@ -308,10 +445,13 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
                               + [ctypes.c_int64, ctypes.c_void_p])
     lib.pair_sums.restype = None
     vp, i64 = ctypes.c_void_p, ctypes.c_int64
-    for name, real in (("table_count_f32", ctypes.c_float), ("table_count_f64", ctypes.c_double)):
+    lib.step_pair_sums.argtypes = [vp] * 3 + [i64] * 3 + [vp] * 5 + [f] * 6 + [i64, vp, vp]
+    lib.step_pair_sums.restype = None
+    for name, real in (("table_count_f32", ctypes.c_float), ("table_count_f64", ctypes.c_double),
+                       ("table_count_avx2", ctypes.c_float)):
         getattr(lib, name).argtypes = [vp] * 6 + [i64] * 2 + [real] * 2 + [i64, vp, vp]
         getattr(lib, name).restype = None
-    lib.table_fill.argtypes = [vp] * 4 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64]
+    lib.table_fill.argtypes = [vp] * 4 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64, vp]
     lib.table_fill.restype = None
     return lib
 
@@ -420,7 +560,12 @@ def disabled() -> Iterator[None]:
         _enabled = old
 
 
-@torch.library.custom_op("torchrings::pair_sums", mutates_args=())
+#: The op's namespace: the package's name, so that a second copy of the package imported
+#: under another name (the A/B scripts' "before" tree) registers its own op.
+OP_NAMESPACE = __name__.split(".")[0]
+
+
+@torch.library.custom_op(f"{OP_NAMESPACE}::pair_sums", mutates_args=())
 def pair_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
               rows: torch.Tensor | None, constants: list[float]) -> torch.Tensor:
     """:func:`torchrings.kernels.pair_block` over one table, in C: ``(4, Q)`` rows
@@ -458,6 +603,58 @@ def _pair_sums_fake(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
     return xs.new_empty(4, table.shape[1])
 
 
+@torch.library.custom_op(f"{OP_NAMESPACE}::step_pair_sums", mutates_args=())
+def step_pair_sums(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
+                   tables: list[torch.Tensor], rows: list[torch.Tensor],
+                   slots: list[torch.Tensor], constants: list[float]) -> torch.Tensor:
+    """The pair sums ``(4, P)`` of a whole step table: :func:`pair_sums` of the main part
+    ``(K0, P)`` plus each overflow level's (``tables[l]`` ``(K, Q)``, its columns'
+    particles ``rows[l]``), added back through ``slots[l]`` ``(P,)`` as
+    :func:`torchrings.kernels.step_force_planes` adds them, in one call (bit for bit
+    the same)."""
+    if _lib is None:
+        raise RuntimeError("torchrings.native.step_pair_sums: the kernel is not loaded")
+    for name, t, dtype in (("xs", xs, torch.float32), ("ys", ys, torch.float32),
+                           ("main", main, torch.int32)):
+        if t.dtype != dtype or t.device.type != "cpu":
+            raise TypeError(f"step_pair_sums: {name} must be a CPU {dtype} tensor, got "
+                            f"{t.dtype} on {t.device}")
+    if not len(tables) == len(rows) == len(slots):
+        raise ValueError("step_pair_sums: one table, rows and slot per level")
+    xs, ys, main = xs.contiguous(), ys.contiguous(), main.contiguous()
+    K0, P = main.shape
+    tables = [t.contiguous() for t in tables]
+    for t, r, sl in zip(tables, rows, slots, strict=True):
+        _ptr(t, torch.int32, "table")
+        _ptr(r, torch.int64, "rows")
+        _ptr(sl, torch.int64, "slot")
+        if r.shape != (t.shape[1],) or sl.shape != (P,):
+            raise ValueError("step_pair_sums: rows must be (Q,) and slot (P,)")
+    out = torch.empty(4, P, dtype=torch.float32)
+    scratch = torch.empty(4 * max([t.shape[1] for t in tables], default=1),
+                          dtype=torch.float32)
+
+    def arr(ctype, values):
+        return (ctype * max(1, len(values)))(*values)
+
+    i64, vp = ctypes.c_int64, ctypes.c_void_p
+    _lib.step_pair_sums(xs.data_ptr(), ys.data_ptr(), main.data_ptr(), K0, P, len(tables),
+                        arr(vp, [t.data_ptr() for t in tables]),
+                        arr(i64, [t.shape[0] for t in tables]),
+                        arr(i64, [t.shape[1] for t in tables]),
+                        arr(vp, [r.data_ptr() for r in rows]),
+                        arr(vp, [sl.data_ptr() for sl in slots]), *constants,
+                        torch.get_num_threads(), out.data_ptr(), scratch.data_ptr())
+    return out
+
+
+@step_pair_sums.register_fake
+def _step_pair_sums_fake(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
+                         tables: list[torch.Tensor], rows: list[torch.Tensor],
+                         slots: list[torch.Tensor], constants: list[float]) -> torch.Tensor:
+    return xs.new_empty(4, main.shape[1])
+
+
 # ---------------------------------------------------------------------- the table build
 def build_active(x: torch.Tensor) -> bool:
     """Whether the compiled step table's build on coordinates like ``x`` runs
@@ -489,7 +686,8 @@ def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,
         raise ValueError(f"native table build: start and length must be (5, {P})")
     words = torch.empty(start.shape, dtype=torch.int64)
     counts = torch.empty(P, dtype=torch.int64)
-    kernel = _lib.table_count_f32 if sx.dtype == torch.float32 else _lib.table_count_f64
+    kernel = {"avx2": _lib.table_count_avx2, "scalar": _lib.table_count_f32}[_count_form] \
+        if sx.dtype == torch.float32 else _lib.table_count_f64
     i32 = torch.int32
     kernel(_ptr(sx, sx.dtype, "sx"), _ptr(sy, sx.dtype, "sy"), _ptr(tagged, i32, "tagged"),
            _ptr(first, i32, "first"), _ptr(start, i32, "start"),
@@ -508,7 +706,8 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
     slot)`` per level, ``slot`` the ``(P,)`` int64 column of each particle (``Q`` =
     none), as :func:`torchrings.step_table.overflow_columns` gives it."""
     P = tagged.shape[0]
-    main = torch.full((K0, P), P, dtype=torch.int32)
+    main = torch.empty((K0, P), dtype=torch.int32)  # every slot written by the C
+    inverse = torch.empty(P, dtype=torch.int32)
     tables = [torch.full((K, Q), P, dtype=torch.int32) for _, K, Q, _ in levels]
     slots = [slot.contiguous() for *_, slot in levels]
     for slot in slots:
@@ -527,5 +726,5 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
                     arr(i64, [lv[1] for lv in levels]), arr(i64, [lv[2] for lv in levels]),
                     arr(ctypes.c_void_p, [t.data_ptr() for t in tables]),
                     arr(ctypes.c_void_p, [s.data_ptr() for s in slots]),
-                    torch.get_num_threads())
+                    torch.get_num_threads(), inverse.data_ptr())
     return main, tables
