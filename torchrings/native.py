@@ -184,6 +184,33 @@ void step_pair_sums(const float* xs, const float* ys, const int32_t* main_pk, in
    overflow level. The keep rule is step_table._candidates' and the slots are
    _pop_lowest's and _fill_pass's, bit for bit. REAL is float or double. */
 #define TABLE_KERNELS(SUFFIX, REAL)                                                     \
+static inline void count_one_##SUFFIX(const REAL* sx, const REAL* sy,                   \
+                                      const int32_t* tagged, const int32_t* first,      \
+                                      const int32_t* start, const int32_t* length,      \
+                                      int64_t P, int64_t n, REAL cut2, REAL inner,      \
+                                      int64_t p, int64_t* words, int64_t* counts) {     \
+  const int32_t i = tagged[p] & 1073741823, f = first[p];                               \
+  const REAL x = sx[p], y = sy[p];                                                      \
+  int64_t total = 0;                                                                    \
+  for (int r = 0; r < 5; ++r) {                                                         \
+    const int32_t s = start[r * P + p], len = length[r * P + p];                        \
+    int64_t w = 0;                                                                      \
+    for (int32_t b = 0; b < len; ++b) {                                                 \
+      const int32_t c = s + b;                                                          \
+      const REAL dx = sx[c] - x, dy = sy[c] - y;                                        \
+      const REAL r2 = dx * dx + dy * dy;                                                \
+      const int32_t j = tagged[c] & 1073741823;                                         \
+      const int same = j >= f && j < f + n;                                             \
+      const int32_t gap = j > i ? j - i : i - j;                                        \
+      const int bonded = gap == 1 || gap == n - 1;                                      \
+      const REAL limit = same ? ((c == p || bonded) ? (REAL)-1.0 : inner) : cut2;       \
+      if (r2 <= limit) w |= (int64_t)1 << b;                                            \
+    }                                                                                   \
+    words[r * P + p] = w;                                                               \
+    total += __builtin_popcountll((unsigned long long)w);                               \
+  }                                                                                     \
+  counts[i] = total;                                                                    \
+}                                                                                       \
 void table_count_##SUFFIX(const REAL* sx, const REAL* sy, const int32_t* tagged,        \
                           const int32_t* first, const int32_t* start,                   \
                           const int32_t* length, int64_t P, int64_t n, REAL cut2,       \
@@ -191,27 +218,8 @@ void table_count_##SUFFIX(const REAL* sx, const REAL* sy, const int32_t* tagged,
   const REAL inner = same2 < cut2 ? same2 : cut2;                                       \
   _Pragma("omp parallel for if (threads > 1) num_threads(threads) schedule(static)")    \
   for (int64_t p = 0; p < P; ++p) {                                                     \
-    const int32_t i = tagged[p] & 1073741823, f = first[p];                             \
-    const REAL x = sx[p], y = sy[p];                                                    \
-    int64_t total = 0;                                                                  \
-    for (int r = 0; r < 5; ++r) {                                                       \
-      const int32_t s = start[r * P + p], len = length[r * P + p];                      \
-      int64_t w = 0;                                                                    \
-      for (int32_t b = 0; b < len; ++b) {                                               \
-        const int32_t c = s + b;                                                        \
-        const REAL dx = sx[c] - x, dy = sy[c] - y;                                      \
-        const REAL r2 = dx * dx + dy * dy;                                              \
-        const int32_t j = tagged[c] & 1073741823;                                       \
-        const int same = j >= f && j < f + n;                                           \
-        const int32_t gap = j > i ? j - i : i - j;                                      \
-        const int bonded = gap == 1 || gap == n - 1;                                    \
-        const REAL limit = same ? ((c == p || bonded) ? (REAL)-1.0 : inner) : cut2;     \
-        if (r2 <= limit) w |= (int64_t)1 << b;                                          \
-      }                                                                                 \
-      words[r * P + p] = w;                                                             \
-      total += __builtin_popcountll((unsigned long long)w);                             \
-    }                                                                                   \
-    counts[i] = total;                                                                  \
+    count_one_##SUFFIX(sx, sy, tagged, first, start, length, P, n, cut2, inner, p,      \
+                       words, counts);                                                  \
   }                                                                                     \
 }
 TABLE_KERNELS(f32, float)
@@ -288,31 +296,9 @@ void table_count_avx2(const float* sx, const float* sy, const int32_t* tagged,
     _mm256_storeu_si256((__m256i*)is, i);
     for (int l = 0; l < 8; ++l) counts[is[l]] = total[l];
   }
-  if (8 * nvec < P) { /* the last particles: the scalar pass on them */
-    const int64_t p0 = 8 * nvec;
-    for (int64_t p = p0; p < P; ++p) {
-      const int32_t i = tagged[p] & 1073741823, f = first[p];
-      const float x = sx[p], y = sy[p];
-      int64_t total = 0;
-      for (int r = 0; r < 5; ++r) {
-        const int32_t s = start[r * P + p], len = length[r * P + p];
-        int64_t w = 0;
-        for (int32_t b = 0; b < len; ++b) {
-          const int32_t c = s + b;
-          const float dx = sx[c] - x, dy = sy[c] - y;
-          const float r2 = dx * dx + dy * dy;
-          const int32_t j = tagged[c] & 1073741823;
-          const int same = j >= f && j < f + n;
-          const int32_t gap = j > i ? j - i : i - j;
-          const int bonded = gap == 1 || gap == n - 1;
-          const float limit = same ? ((c == p || bonded) ? -1.0f : inner) : cut2;
-          if (r2 <= limit) w |= (int64_t)1 << b;
-        }
-        words[r * P + p] = w;
-        total += __builtin_popcountll((unsigned long long)w);
-      }
-      counts[i] = total;
-    }
+  for (int64_t p = 8 * nvec; p < P; ++p) { /* the last particles: the scalar pass */
+    count_one_f32(sx, sy, tagged, first, start, length, P, n, cut2, inner, p, words,
+                  counts);
   }
 }
 
@@ -560,6 +546,25 @@ def disabled() -> Iterator[None]:
         _enabled = old
 
 
+def _checked(op: str, xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
+             table_name: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``xs, ys, table`` made contiguous, after checking that the kernel is loaded and
+    that they are the CPU float32 planes and int32 slots the C reads."""
+    if _lib is None:
+        raise RuntimeError(f"torchrings.native.{op}: the kernel is not loaded (load())")
+    for name, t, dtype in (("xs", xs, torch.float32), ("ys", ys, torch.float32),
+                           (table_name, table, torch.int32)):
+        if t.dtype != dtype or t.device.type != "cpu":
+            raise TypeError(f"{op}: {name} must be a CPU {dtype} tensor, got "
+                            f"{t.dtype} on {t.device}")
+    return xs.contiguous(), ys.contiguous(), table.contiguous()
+
+
+def _array(ctype: type, values: list) -> ctypes.Array:
+    """A C array of ``values`` (one zero element when empty) for a pointer argument."""
+    return (ctype * max(1, len(values)))(*values)
+
+
 #: The op's namespace: the package's name, so that a second copy of the package imported
 #: under another name (the A/B scripts' "before" tree) registers its own op.
 OP_NAMESPACE = __name__.split(".")[0]
@@ -576,14 +581,7 @@ def pair_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
     table (column ``c`` is particle ``c``); ``constants``: ``eps_c, eps_adh, 1/sigma,
     sigma^2, l_adh^2, l_Lambda^2``.
     """
-    if _lib is None:
-        raise RuntimeError("torchrings.native.pair_sums: the kernel is not loaded (load())")
-    for name, t, dtype in (("xs", xs, torch.float32), ("ys", ys, torch.float32),
-                           ("table", table, torch.int32)):
-        if t.dtype != dtype or t.device.type != "cpu":
-            raise TypeError(f"pair_sums: {name} must be a CPU {dtype} tensor, got "
-                            f"{t.dtype} on {t.device}")
-    xs, ys, table = xs.contiguous(), ys.contiguous(), table.contiguous()
+    xs, ys, table = _checked("pair_sums", xs, ys, table, "table")
     K, Q = table.shape
     if rows is not None:
         if rows.shape != (Q,) or rows.dtype != torch.int64:
@@ -612,16 +610,9 @@ def step_pair_sums(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
     particles ``rows[l]``), added back through ``slots[l]`` ``(P,)`` as
     :func:`torchrings.kernels.step_force_planes` adds them, in one call (bit for bit
     the same)."""
-    if _lib is None:
-        raise RuntimeError("torchrings.native.step_pair_sums: the kernel is not loaded")
-    for name, t, dtype in (("xs", xs, torch.float32), ("ys", ys, torch.float32),
-                           ("main", main, torch.int32)):
-        if t.dtype != dtype or t.device.type != "cpu":
-            raise TypeError(f"step_pair_sums: {name} must be a CPU {dtype} tensor, got "
-                            f"{t.dtype} on {t.device}")
+    xs, ys, main = _checked("step_pair_sums", xs, ys, main, "main")
     if not len(tables) == len(rows) == len(slots):
         raise ValueError("step_pair_sums: one table, rows and slot per level")
-    xs, ys, main = xs.contiguous(), ys.contiguous(), main.contiguous()
     K0, P = main.shape
     tables = [t.contiguous() for t in tables]
     for t, r, sl in zip(tables, rows, slots, strict=True):
@@ -634,16 +625,13 @@ def step_pair_sums(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
     scratch = torch.empty(4 * max([t.shape[1] for t in tables], default=1),
                           dtype=torch.float32)
 
-    def arr(ctype, values):
-        return (ctype * max(1, len(values)))(*values)
-
     i64, vp = ctypes.c_int64, ctypes.c_void_p
     _lib.step_pair_sums(xs.data_ptr(), ys.data_ptr(), main.data_ptr(), K0, P, len(tables),
-                        arr(vp, [t.data_ptr() for t in tables]),
-                        arr(i64, [t.shape[0] for t in tables]),
-                        arr(i64, [t.shape[1] for t in tables]),
-                        arr(vp, [r.data_ptr() for r in rows]),
-                        arr(vp, [sl.data_ptr() for sl in slots]), *constants,
+                        _array(vp, [t.data_ptr() for t in tables]),
+                        _array(i64, [t.shape[0] for t in tables]),
+                        _array(i64, [t.shape[1] for t in tables]),
+                        _array(vp, [r.data_ptr() for r in rows]),
+                        _array(vp, [sl.data_ptr() for sl in slots]), *constants,
                         torch.get_num_threads(), out.data_ptr(), scratch.data_ptr())
     return out
 
@@ -715,16 +703,13 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
         if slot.shape != (P,):
             raise ValueError(f"native table build: slot must be ({P},)")
 
-    def arr(ctype, values):
-        return (ctype * max(1, len(values)))(*values)
-
     i64 = ctypes.c_int64
     i32 = torch.int32
     _lib.table_fill(_ptr(words, torch.int64, "words"), _ptr(start, i32, "start"),
                     _ptr(tagged, i32, "tagged"), _ptr(first, i32, "first"), P, n, K0,
-                    main.data_ptr(), len(levels), arr(i64, [lv[0] for lv in levels]),
-                    arr(i64, [lv[1] for lv in levels]), arr(i64, [lv[2] for lv in levels]),
-                    arr(ctypes.c_void_p, [t.data_ptr() for t in tables]),
-                    arr(ctypes.c_void_p, [s.data_ptr() for s in slots]),
+                    main.data_ptr(), len(levels), _array(i64, [lv[0] for lv in levels]),
+                    _array(i64, [lv[1] for lv in levels]), _array(i64, [lv[2] for lv in levels]),
+                    _array(ctypes.c_void_p, [t.data_ptr() for t in tables]),
+                    _array(ctypes.c_void_p, [s.data_ptr() for s in slots]),
                     torch.get_num_threads(), inverse.data_ptr())
     return main, tables
