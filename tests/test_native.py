@@ -75,6 +75,31 @@ def test_pair_sums_equal_the_compiled_torch_loop_bit_for_bit(capacity):
     assert tails > 0
 
 
+@pytest.mark.parametrize("capacity", [None, (1, 2, 24, 2, 16)])
+def test_step_pair_sums_equal_the_torch_add_back_bit_for_bit(capacity):
+    """The whole table in one C call (main part, levels, their add-back through the
+    slots with +0.0 for a particle without a column) gives the compiled torch form's
+    sums bit for bit, signed zeros included (compared as int32 patterns)."""
+    from torchrings.kernels import step_table_sums
+
+    sim = _dense()
+    s, nl, p = sim.state, sim.nlist, sim.params
+    nl.ensure_pairs()
+    sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles, p.n,
+                    s.types, p.sigma + nl.skin, capacity, adapt=False)
+    xs, ys = _planes(s.positions)
+    k = sim._k
+    tensors = sp.tensors()
+    got = native.step_pair_sums(xs, ys, tensors[0], list(tensors[1::3]),
+                                list(tensors[2::3]), list(tensors[3::3]),
+                                [getattr(k, name) for name in CONSTANTS])
+    want = torch.stack(torch.compile(step_table_sums, dynamic=False)(xs, ys, tensors, k))
+    assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+    without = [(lv.slot == lv.table.shape[1]).sum() for lv in sp.levels]
+    assert any(int(c) > 0 for c in without)  # particles without a column (the +0.0)
+    assert float(got[3].sum()) > 0
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_compiled_step_with_the_native_loops_runs_the_torch_trajectory_bit_for_bit(dtype):
     """A compiled run (rebuilds and growing levels included) is the same with the C
@@ -215,6 +240,7 @@ def test_vectorized_count_pass_equals_the_scalar_one(monkeypatch, scale):
     assert s.n_particles % 8 != 0
     if scale < 1:
         assert run_length(cell_runs(s.positions.reshape(-1, 2), nl.radius)[4]) > 32
+        _assert_count_matches_torch(s, p, nl.radius)
     tables = {}
     for form in ("scalar", "avx2"):
         monkeypatch.setattr(native, "_count_form", form)
@@ -225,3 +251,22 @@ def test_vectorized_count_pass_equals_the_scalar_one(monkeypatch, scale):
     assert a.capacity == b.capacity
     assert all(torch.equal(x, y) for x, y in zip(a.tensors(), b.tensors(), strict=True))
     assert int(((a.main & 0x1FFFFFFF) < s.n_particles).sum()) > s.n_particles  # real pairs
+
+
+def _assert_count_matches_torch(s, p, radius):
+    """The C count pass (vector form) against torch's ``_count_pass`` on the inputs of
+    one build, with kept candidates past bit 32 of a word."""
+    from torchrings.neighbors import cell_runs, ring_of
+    from torchrings.step_table import TAG_BIT, _count_pass, run_length
+
+    P, n = s.n_particles, p.n
+    order, sx, sy, start, length = cell_runs(s.positions.reshape(P, 2), radius)
+    ring_s = ring_of(P, n, s.device).index_select(0, order)
+    tagged = order | ((s.types == 1).index_select(0, ring_s).to(torch.int32) << TAG_BIT)
+    first = ring_s * n
+    cut2, same2 = radius ** 2, (p.sigma + 1.0) ** 2
+    words, counts = native.table_count(sx, sy, tagged, first, start, length, n, cut2, same2)
+    want_words, want_counts = _count_pass(sx, sy, tagged, first, start, length, n, cut2,
+                                          same2, run_length(length))
+    assert bool(((words >> 32) != 0).any())  # the upper half of the words is used
+    assert torch.equal(words, want_words.to(torch.int64)) and torch.equal(counts, want_counts)

@@ -115,6 +115,25 @@ def table_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
     return pair_block(xs, ys, take(xs, rows), take(ys, rows), table, k)
 
 
+def step_table_sums(xs: torch.Tensor, ys: torch.Tensor, sp: tuple[torch.Tensor, ...],
+                    k: StepConstants
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`table_sums` of a whole step table (:meth:`StepPairs.tensors`): the main
+    part, then each overflow level added back through its ``slot`` (``+0.0`` where a
+    particle has no column), level by level. :func:`torchrings.native.step_pair_sums`
+    computes the same in one call."""
+    fx, fy, n1, na = table_sums(xs, ys, sp[0], None, k)
+    zero = fx.new_zeros(1)
+    for i in range(1, len(sp), 3):
+        table, rows, slot = sp[i:i + 3]
+        ox, oy, o1, oa = table_sums(xs, ys, table, rows, k)
+        fx = fx + take(torch.cat([ox, zero]), slot)
+        fy = fy + take(torch.cat([oy, zero]), slot)
+        n1 = n1 + take(torch.cat([o1, zero]), slot)
+        na = na + take(torch.cat([oa, zero]), slot)
+    return fx, fy, n1, na
+
+
 def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: StepConstants
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`pair_block` over the eager blocks of ``sp``, with fewer, in-place ops."""
@@ -180,6 +199,9 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     yb = torch.cat([pad, x[..., 1].reshape(-1), sentinel, pad])
     xs, ys = xb[n:], yb[n:]  # (P + 1 + n,): particle i at i, the sentinel at P
     if isinstance(sp, StepPairs) and not native.active(x):  # eager torch: blocks, levels
+        if sp.blocks is None:
+            raise ValueError("step_force_planes: the eager torch loop needs the table's "
+                             "blocks (StepPairs.prepare_eager)")
         fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
     else:  # all at once (the form for torch.compile): main, then the overflow levels
         if isinstance(sp, StepPairs):
@@ -189,15 +211,7 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
                                         list(sp[3::3]), native_constants(k))
             fx, fy, n1, na = out[0], out[1], out[2], out[3]
         else:
-            fx, fy, n1, na = table_sums(xs, ys, sp[0], None, k)
-            zero = fx.new_zeros(1)
-            for i in range(1, len(sp), 3):
-                table, rows, slot = sp[i:i + 3]
-                ox, oy, o1, oa = table_sums(xs, ys, table, rows, k)
-                fx = fx + take(torch.cat([ox, zero]), slot)
-                fy = fy + take(torch.cat([oy, zero]), slot)
-                n1 = n1 + take(torch.cat([o1, zero]), slot)
-                na = na + take(torch.cat([oa, zero]), slot)
+            fx, fy, n1, na = step_table_sums(xs, ys, sp, k)
     fx, fy, n1, na = fx.view(R, n), fy.view(R, n), n1.view(R, n), na.view(R, n)
 
     def shifted(plane: torch.Tensor, offset: int) -> torch.Tensor:  # plane[i + offset]

@@ -353,14 +353,16 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
          "-fPIC", "-std=c11")
 
 #: Fingerprint (:func:`fingerprint`) of the torch code :data:`SOURCE` mirrors:
-#: :func:`torchrings.kernels.pair_block`, :func:`torchrings.step_table.unpack_slots` with
-#: the slot codes, and the table build's passes (:func:`torchrings.step_table._candidates`,
+#: :func:`torchrings.kernels.pair_block` and the levels' add-back
+#: (:func:`~torchrings.kernels.step_table_sums`), :func:`torchrings.step_table.unpack_slots`
+#: with the slot codes and :func:`~torchrings.step_table.overflow_columns`, and the table
+#: build's passes (:func:`torchrings.step_table._candidates`,
 #: ``_count_pass``, ``_pop_lowest``, ``_fill_pass``: the keep rule, the counts, the slot
 #: order).
 #: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
 #: (with a warning) until the C has the term too and this line the new value: so a new
 #: pair term is never silently left out of the step.
-MIRRORED = "4085c25dd21de92f:3549480e459ff81b:35bab0b260a8bba3"
+MIRRORED = "1354cd16e7ec8945:52d0bd90a86e5172:35bab0b260a8bba3"
 
 #: The float32 count pass: ``"avx2"`` (8 particles a vector) or ``"scalar"`` (the
 #: reference loop; tests compare the two).
@@ -464,7 +466,8 @@ def fingerprint() -> str:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     codes = (st.INDEX_BITS, st.CODE_SAME, st.CODE_TYPE2, st.CODE_TYPE1)
-    return ":".join((digest(kernels.pair_block), digest(st.unpack_slots, codes),
+    return ":".join((digest(kernels.pair_block, kernels.step_table_sums),
+                     digest(st.unpack_slots, st.overflow_columns, codes),
                      digest(st._candidates, st._count_pass, st._pop_lowest, st._fill_pass,
                             st.TAG_BIT, st.ROWS)))
 
@@ -615,10 +618,12 @@ def step_pair_sums(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
         raise ValueError("step_pair_sums: one table, rows and slot per level")
     K0, P = main.shape
     tables = [t.contiguous() for t in tables]
+    rows = [r.contiguous() for r in rows]
+    slots = [sl.contiguous() for sl in slots]
     for t, r, sl in zip(tables, rows, slots, strict=True):
-        _ptr(t, torch.int32, "table")
-        _ptr(r, torch.int64, "rows")
-        _ptr(sl, torch.int64, "slot")
+        _ptr(t, torch.int32, "table", "step_pair_sums")
+        _ptr(r, torch.int64, "rows", "step_pair_sums")
+        _ptr(sl, torch.int64, "slot", "step_pair_sums")
         if r.shape != (t.shape[1],) or sl.shape != (P,):
             raise ValueError("step_pair_sums: rows must be (Q,) and slot (P,)")
     out = torch.empty(4, P, dtype=torch.float32)
@@ -652,10 +657,11 @@ def build_active(x: torch.Tensor) -> bool:
             and x.dtype in (torch.float32, torch.float64))
 
 
-def _ptr(t: torch.Tensor, dtype: torch.dtype, name: str) -> int:
+def _ptr(t: torch.Tensor, dtype: torch.dtype, name: str, op: str = "native table build"
+         ) -> int:
     """``t``'s data pointer, after checking what the C reads it as."""
     if t.dtype != dtype or t.device.type != "cpu" or not t.is_contiguous():
-        raise TypeError(f"native table build: {name} must be a contiguous CPU {dtype} "
+        raise TypeError(f"{op}: {name} must be a contiguous CPU {dtype} "
                         f"tensor, got {t.dtype} on {t.device}"
                         f"{'' if t.is_contiguous() else ', not contiguous'}")
     return t.data_ptr()
@@ -672,6 +678,8 @@ def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,
         raise TypeError(f"native table build: sx must be float32 or float64, got {sx.dtype}")
     if start.shape != (5, P) or length.shape != (5, P):
         raise ValueError(f"native table build: start and length must be (5, {P})")
+    if P and int(length.max()) > 62:
+        raise ValueError("native table build: a run longer than 62 candidates (one word)")
     words = torch.empty(start.shape, dtype=torch.int64)
     counts = torch.empty(P, dtype=torch.int64)
     kernel = {"avx2": _lib.table_count_avx2, "scalar": _lib.table_count_f32}[_count_form] \
