@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import time
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -63,16 +62,6 @@ def tb_scalars(job: Path, tag: str) -> list[tuple[int, float]]:
     ea = EventAccumulator(str(job), size_guidance={"scalars": 0})
     ea.Reload()
     return [(e.step, e.value) for e in ea.Scalars(tag)]
-
-
-def log_times(job: Path, pattern: str) -> list[float]:
-    """Timestamps (s) of the lines of the job's Hydra log that contain ``pattern``."""
-    out = []
-    for line in (job / "run.log").read_text().splitlines():
-        if pattern in line:
-            stamp = line[1:line.index("]")]
-            out.append(datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp())
-    return out
 
 
 def children(pid: int) -> list[int]:
@@ -225,8 +214,10 @@ def test_preempted_job_is_requeued_and_resumes(local_sweep: dict, basic_sweep: P
 
 # ---------------------------------------------------------------------- joblib
 HOOK = '''\
-"""Test hook: record torch's thread count in each job when it creates its Progress
-(after the runner applied `threads`), with its pid."""
+"""Test hook: when a job creates its Progress (after the runner applied `threads`), record
+its pid and torch's thread count, and wait (up to 120 s) until the other job has got as far.
+Two jobs that run at the same time both see the other ("met"); a launcher that ran them one
+after the other leaves the first alone past the timeout ("alone"). No timing race decides it."""
 import os
 import sys
 
@@ -247,9 +238,17 @@ if _LOG:
                 init = module.Progress.__init__
 
                 def __init__(self, *args, **kwargs):
+                    import time
+
                     import torch
+                    meet = os.environ["TORCHRINGS_TEST_RENDEZVOUS"]
+                    open(os.path.join(meet, str(os.getpid())), "w").close()
+                    deadline = time.monotonic() + 120.0
+                    while len(os.listdir(meet)) < 2 and time.monotonic() < deadline:
+                        time.sleep(0.05)
+                    met = "met" if len(os.listdir(meet)) >= 2 else "alone"
                     with open(_LOG, "a") as f:
-                        f.write(f"{os.getpid()} {torch.get_num_threads()}\\n")
+                        f.write(f"{os.getpid()} {torch.get_num_threads()} {met}\\n")
                     init(self, *args, **kwargs)
 
                 module.Progress.__init__ = __init__
@@ -267,30 +266,25 @@ def test_joblib_runs_two_jobs_at_once_with_one_thread_each(joblib_plugin, basic_
     hook.mkdir()
     (hook / "sitecustomize.py").write_text(HOOK)
     threads_log = tmp_path / "threads.log"
+    rendezvous = tmp_path / "rendezvous"
+    rendezvous.mkdir()
     # 2 threads per job by default here: without `threads=1`, 2 jobs would oversubscribe
     env = _env(OMP_NUM_THREADS="2", MKL_NUM_THREADS="2",
                TORCHRINGS_TEST_THREADS_LOG=str(threads_log),
+               TORCHRINGS_TEST_RENDEZVOUS=str(rendezvous),
                PYTHONPATH=os.pathsep.join(filter(None, [str(hook),
                                                         os.environ.get("PYTHONPATH")])))
     out = tmp_path / "out"
     run([*SWEEP, "hydra/launcher=pool", "hydra.launcher.n_jobs=2", "threads=1",
          f"out={out}"], cwd=tmp_path, env=env)
     assert jobs_in(out) == SWEEP_JOBS
-    spans = []
     for name in SWEEP_JOBS:
-        job = out / name
-        (start,), (end,) = log_times(job, "starting "), log_times(job, "outputs in ")
-        spans.append((start, end))
-        assert_same_outputs(basic_sweep / name, job)
-    # both jobs were running at the same time: each started before the other ended
-    (s0, e0), (s1, e1) = spans
-    t0 = min(s0, s1)
-    print(f"joblib jobs ran over [{s0 - t0:.2f}, {e0 - t0:.2f}] and "
-          f"[{s1 - t0:.2f}, {e1 - t0:.2f}] s")
-    assert max(s0, s1) < min(e0, e1), spans
+        assert_same_outputs(basic_sweep / name, out / name)
     records = [line.split() for line in threads_log.read_text().splitlines()]
-    assert len(records) == 2 and len({pid for pid, _ in records}) == 2  # two workers
-    assert all(n == "1" for _, n in records), records  # torch.get_num_threads() == 1
+    assert len(records) == 2 and len({pid for pid, _, _ in records}) == 2  # two workers
+    assert all(n == "1" for _, n, _ in records), records  # torch.get_num_threads() == 1
+    # both jobs were running at the same time: each waited at the rendezvous for the other
+    assert all(met == "met" for _, _, met in records), records
 
 
 # ---------------------------------------------------------------------- SLURM
