@@ -9,13 +9,12 @@ import torch
 
 import torchrings as tr
 from torchrings import ModelParams, native
-from torchrings.kernels import pair_block, step_force
+from torchrings.kernels import native_constants, pair_block, step_force
 from torchrings.neighbors import take
 from torchrings.step_table import StepPairs, step_pairs
 
 pytestmark = pytest.mark.skipif(not native.load(), reason="native pair loop unavailable")
 
-CONSTANTS = ("eps_c", "eps_adh", "inv_sigma", "sigma2", "l_adh2", "l_Lambda2")
 
 
 def _dense(N: int = 105, steps: int = 40, seed: int = 5) -> tr.Simulation:
@@ -58,7 +57,7 @@ def test_pair_sums_equal_the_compiled_torch_loop_bit_for_bit(capacity):
     xs, ys = _planes(s.positions)
     k = sim._k
     compiled = torch.compile(pair_block, dynamic=False)
-    constants = [getattr(k, name) for name in CONSTANTS]
+    constants = native_constants(k)
     tails, contacts, cases = 0, 0.0, 0
     cut = [(t[:, :-3], r[:-3], x[:-3], y[:-3]) for t, r, x, y in _cases(sim, xs, ys)
            if r is not None]  # overflow columns come in 16s: a tail with rows too
@@ -92,7 +91,7 @@ def test_step_pair_sums_equal_the_torch_add_back_bit_for_bit(capacity):
     tensors = sp.tensors()
     got = native.step_pair_sums(xs, ys, tensors[0], list(tensors[1::3]),
                                 list(tensors[2::3]), list(tensors[3::3]),
-                                [getattr(k, name) for name in CONSTANTS])
+                                native_constants(k))
     want = torch.stack(torch.compile(step_table_sums, dynamic=False)(xs, ys, tensors, k))
     assert torch.equal(got.view(torch.int32), want.view(torch.int32))
     without = [(lv.slot == lv.table.shape[1]).sum() for lv in sp.levels]
@@ -140,7 +139,7 @@ def test_pair_sums_refuses_wrong_input_and_has_a_consistent_fake():
     sim = _dense(N=40, steps=5)
     xs, ys = _planes(sim.state.positions)
     table = sim.step_pairs.main
-    constants = [getattr(sim._k, name) for name in CONSTANTS]
+    constants = native_constants(sim._k)
     with pytest.raises(TypeError, match="xs must be a CPU torch.float32"):
         native.pair_sums(xs.double(), ys, table, None, constants)
     with pytest.raises(TypeError, match="table must be a CPU torch.int32"):

@@ -7,10 +7,11 @@ term); these kernels compute the same sum in one pass over the narrow step table
 both (``docs/adding_a_term.md``).
 
 - :func:`pair_block`: the pair loop of the compiled step (all particles at once);
-- :func:`table_sums`: one table's pair loop, by :func:`torchrings.native.pair_sums` (the
-  same sums in C with hardware gathers, float32 on AVX2 CPUs, eager and compiled) where
-  it is active, else by :func:`pair_block`; :func:`step_force_planes` calls
-  :func:`torchrings.native.step_pair_sums` for the whole table where it is active;
+- :func:`table_sums`: one table's pair loop by :func:`pair_block`, and
+  :func:`step_table_sums` the whole table's, levels added back; where
+  :func:`torchrings.native.active` (float32 on AVX2 CPUs, eager and compiled),
+  :func:`step_force_planes` calls :func:`torchrings.native.step_pair_sums` instead: the
+  same sums in C with hardware gathers, equal bit for bit to these compiled;
 - :func:`_eager_pairs`: the torch loop for the eager step (blocks of particles, in place),
   where the native one is not active;
 - :func:`step_force_planes`: pair loop, tension, wall, bonds and area; called by
@@ -103,12 +104,7 @@ def table_sums(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`pair_block` of the columns of one table: ``(K, Q)`` packed slots whose
     column ``c`` is particle ``rows[c]`` (an overflow level) or ``c`` (``rows`` None, the
-    main table). By :func:`torchrings.native.pair_sums` where
-    :func:`torchrings.native.active` (equal bit for bit to :func:`pair_block` compiled),
-    else by :func:`pair_block`."""
-    if native.active(xs):
-        out = native.pair_sums(xs, ys, table, rows, native_constants(k))
-        return out[0], out[1], out[2], out[3]
+    main table)."""
     if rows is None:
         Q = table.shape[1]
         return pair_block(xs, ys, xs[:Q], ys[:Q], table, k)
@@ -181,7 +177,7 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     ``torch.compile``) or a :class:`StepPairs` prepared with
     :meth:`StepPairs.prepare_eager` (blocks of particles, so that the temporaries stay
     in cache; where the native pair loop is active it takes the tensors instead, see
-    :func:`table_sums`). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
+    :func:`step_table_sums`). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
     Lambda_{aM}`` of each ring.
 
     The coordinates are copied once into contiguous planes laid out as

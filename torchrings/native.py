@@ -353,16 +353,16 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
          "-fPIC", "-std=c11")
 
 #: Fingerprint (:func:`fingerprint`) of the torch code :data:`SOURCE` mirrors:
-#: :func:`torchrings.kernels.pair_block` and the levels' add-back
-#: (:func:`~torchrings.kernels.step_table_sums`), :func:`torchrings.step_table.unpack_slots`
-#: with the slot codes and :func:`~torchrings.step_table.overflow_columns`, and the table
-#: build's passes (:func:`torchrings.step_table._candidates`,
-#: ``_count_pass``, ``_pop_lowest``, ``_fill_pass``: the keep rule, the counts, the slot
-#: order).
+#: :func:`torchrings.kernels.pair_block`, one table's loop and the levels' add-back
+#: (:func:`~torchrings.kernels.table_sums`, :func:`~torchrings.kernels.step_table_sums`),
+#: :func:`torchrings.step_table.unpack_slots` with the slot codes and
+#: :func:`~torchrings.step_table.overflow_columns`, and the table build's passes
+#: (:func:`torchrings.step_table._candidates`, ``_count_pass``, ``_pop_lowest``,
+#: ``_fill_pass``: the keep rule, the counts, the slot order).
 #: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
 #: (with a warning) until the C has the term too and this line the new value: so a new
 #: pair term is never silently left out of the step.
-MIRRORED = "1354cd16e7ec8945:52d0bd90a86e5172:35bab0b260a8bba3"
+MIRRORED = "c5a9c47558ecea63:52d0bd90a86e5172:35bab0b260a8bba3"
 
 #: The float32 count pass: ``"avx2"`` (8 particles a vector) or ``"scalar"`` (the
 #: reference loop; tests compare the two).
@@ -466,7 +466,7 @@ def fingerprint() -> str:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     codes = (st.INDEX_BITS, st.CODE_SAME, st.CODE_TYPE2, st.CODE_TYPE1)
-    return ":".join((digest(kernels.pair_block, kernels.step_table_sums),
+    return ":".join((digest(kernels.pair_block, kernels.table_sums, kernels.step_table_sums),
                      digest(st.unpack_slots, st.overflow_columns, codes),
                      digest(st._candidates, st._count_pass, st._pop_lowest, st._fill_pass,
                             st.TAG_BIT, st.ROWS)))
@@ -477,7 +477,7 @@ def _self_check() -> str | None:
     it disagrees with eager :func:`torchrings.kernels.pair_block` on a random table (both
     kinds of column, all three slot codes, close and far pairs and the sentinel)."""
     from .forces import coefficients
-    from .kernels import pair_block, step_constants
+    from .kernels import native_constants, pair_block, step_constants
     from .params import ModelParams
 
     try:
@@ -496,7 +496,7 @@ def _self_check() -> str | None:
     idx = torch.randint(0, P + 1, (K, P), generator=gen, dtype=torch.int32)
     table = idx | (torch.randint(0, 3, (K, P), generator=gen, dtype=torch.int32) << 29)
     rows = torch.randint(0, P + 1, (P,), generator=gen)
-    consts = [k.eps_c, k.eps_adh, k.inv_sigma, k.sigma2, k.l_adh2, k.l_Lambda2]
+    consts = native_constants(k)
     for r, px, py in ((None, xs[:P], ys[:P]), (rows, xs[rows], ys[rows])):
         got = pair_sums(xs, ys, table, r, consts)
         want = torch.stack(pair_block(xs, ys, px, py, table, k))

@@ -536,36 +536,36 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     tagged = order | ((types == 1).index_select(0, ring_s).to(torch.int32) << TAG_BIT)
     first = ring_s * n
     cut2, same2 = float(radius) ** 2, float(same_ring_radius) ** 2
-    if native.build_active(sx):  # the same two passes in C (torchrings.native)
+    in_c = native.build_active(sx)  # the same two passes in C (torchrings.native)
+    if in_c:
         words, counts = native.table_count(sx, sy, tagged, first, start, length, n, cut2,
                                            same2)
-        capacity = choose_capacity(counts, capacity, adapt=adapt)
-        shapes = level_shapes(capacity)
-        columns = [overflow_columns(counts, first_slot, Q) for first_slot, _, Q in shapes]
+    else:
+        words, counts = _compiled("count", _count_pass)(sx, sy, tagged, first, start,
+                                                        length, n, cut2, same2, L)
+    capacity = choose_capacity(counts, capacity, adapt=adapt)
+    shapes = level_shapes(capacity)
+    columns = [overflow_columns(counts, first_slot, Q) for first_slot, _, Q in shapes]
+    if in_c:
         main, tables = native.table_fill(words, start, tagged, first, n, capacity[0],
                                          [(*shape, slot) for shape, (_, slot)
                                           in zip(shapes, columns, strict=True)])
-        levels = [OverflowLevel(table, rows, slot)
-                  for table, (rows, slot) in zip(tables, columns, strict=True)]
-        return StepPairs(main, tuple(levels), capacity)
-    words, counts = _compiled("count", _count_pass)(sx, sy, tagged, first, start, length,
-                                                    n, cut2, same2, L)
-    capacity = choose_capacity(counts, capacity, adapt=adapt)
-    inverse = torch.empty_like(order).index_put_((order.to(torch.int64),),
-                                                 torch.arange(P, device=order.device,
-                                                              dtype=torch.int32))
-    main = _main_rows(words, tagged, first, start, inverse, n, capacity[0])
-    fill = _compiled("fill", _fill_pass)
-    levels = []
-    for first_slot, K, Q in level_shapes(capacity):
-        rows, slot = overflow_columns(counts, first_slot, Q)
-        cols = rows.to(torch.int32)
-        ranks = torch.arange(first_slot, first_slot + K, device=words.device,
-                             dtype=words.dtype)
-        _maybe_dynamic(cols, 0)
-        _maybe_dynamic(ranks, 0)
-        table = fill(words, tagged, first, start, inverse, cols, ranks, n)
-        levels.append(OverflowLevel(table, rows, slot))
+    else:
+        inverse = torch.empty_like(order).index_put_((order.to(torch.int64),),
+                                                     torch.arange(P, device=order.device,
+                                                                  dtype=torch.int32))
+        main = _main_rows(words, tagged, first, start, inverse, n, capacity[0])
+        fill = _compiled("fill", _fill_pass)
+        tables = []
+        for (first_slot, K, _), (rows, _) in zip(shapes, columns, strict=True):
+            cols = rows.to(torch.int32)
+            ranks = torch.arange(first_slot, first_slot + K, device=words.device,
+                                 dtype=words.dtype)
+            _maybe_dynamic(cols, 0)
+            _maybe_dynamic(ranks, 0)
+            tables.append(fill(words, tagged, first, start, inverse, cols, ranks, n))
+    levels = [OverflowLevel(table, rows, slot)
+              for table, (rows, slot) in zip(tables, columns, strict=True)]
     return StepPairs(main, tuple(levels), capacity)
 
 
