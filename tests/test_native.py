@@ -16,7 +16,6 @@ from torchrings.step_table import StepPairs, step_pairs
 pytestmark = pytest.mark.skipif(not native.load(), reason="native pair loop unavailable")
 
 
-
 def _dense(N: int = 105, steps: int = 40, seed: int = 5) -> tr.Simulation:
     """A deformed, dense float32 system with its step table built."""
     p = ModelParams(N=N, Lambda=10.0)
@@ -269,3 +268,68 @@ def _assert_count_matches_torch(s, p, radius):
                                           same2, run_length(length))
     assert bool(((words >> 32) != 0).any())  # the upper half of the words is used
     assert torch.equal(words, want_words.to(torch.int64)) and torch.equal(counts, want_counts)
+
+
+# ---------------------------------------------------------------------- the records
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("replicas", [1, 3])
+def test_ring_contacts_and_clusters_equal_the_torch_search(dtype, replicas):
+    """The records' ring-neighbour table and type-1 clusters in C equal the torch code's
+    exactly, on random centres with pairs at the cutoff to the last bit (both dtypes,
+    one replica and three placed on top of each other), and on a simulated state."""
+    import importlib
+
+    obs = importlib.import_module("torchrings.observables")
+    gen = torch.Generator().manual_seed(replicas)
+    R = 2000
+    c = (torch.rand(R * replicas, 2, generator=gen, dtype=torch.float64) * 60).to(dtype)
+    cutoff = 2.5
+    c[0], c[1] = torch.tensor([10.0, 10.0]), torch.tensor([12.5, 10.0])  # at the cutoff
+    c[2] = torch.tensor([20.0, 20.0])
+    c[3] = torch.tensor([20.0, 22.5], dtype=dtype).nextafter(
+        torch.tensor([20.0, 1e9], dtype=dtype))  # one ulp beyond it
+    system = (torch.arange(replicas).repeat_interleave(R) if replicas > 1 else None)
+    active = torch.rand(R * replicas, generator=gen) < 0.45
+    with native.disabled():
+        want = obs.ring_neighbor_table(c, cutoff, system, replicas)
+        want_labels = obs.connected_components(want, active)
+    got = native.ring_contacts(c, cutoff, system, replicas)
+    assert got is not None and got.dtype == torch.int64
+    assert torch.equal(got, want)
+    assert torch.equal(obs.ring_neighbor_table(c, cutoff, system, replicas), want)
+    assert 1 in want[0].tolist() and 3 not in want[2].tolist()  # the edge cases
+    labels = native.ring_components(want, active)
+    assert torch.equal(labels, want_labels)
+    assert int((labels >= 0).sum()) == int(active.sum())
+    assert len(set(labels[labels >= 0].tolist())) < int(active.sum())  # some clusters
+    p = ModelParams(N=60, Lambda=10.0)
+    sim = tr.Simulation(p, tr.init_state(p, seed=1, dtype=dtype), seed=1)
+    sim.run(30)
+    with native.disabled():
+        want_obs = tr.observables(sim.state, p)
+    assert tr.observables(sim.state, p) == want_obs
+
+
+def test_ring_contacts_decline_a_sparse_grid_and_the_torch_search_takes_over():
+    """A ring far outside the others would need a huge grid: the C declines (None) and
+    :func:`ring_neighbor_table` falls back to the torch search, with the same answer."""
+    import importlib
+
+    obs = importlib.import_module("torchrings.observables")
+    c = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.5], [300.0, 300.0]], dtype=torch.float64)
+    assert native.ring_contacts(c, 2.0, None, 1) is None
+    table = obs.ring_neighbor_table(c, 2.0)
+    assert table.tolist() == [[1, 2], [0, 2], [0, 1], [4, 4]]
+
+
+def test_ring_contacts_rows_wider_than_the_first_guess():
+    """Rows longer than :data:`native.RING_CONTACTS_WIDTH` (a second C call) come out
+    whole, as the torch search gives them."""
+    import importlib
+
+    obs = importlib.import_module("torchrings.observables")
+    c = torch.rand(500, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 10
+    with native.disabled():
+        want = obs.ring_neighbor_table(c, 2.5)
+    assert want.shape[1] > native.RING_CONTACTS_WIDTH
+    assert torch.equal(native.ring_contacts(c, 2.5, None, 1), want)

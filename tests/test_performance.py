@@ -186,7 +186,8 @@ def test_compiled_equals_eager_and_compiles_once_per_shape():
 def test_simulation_energy_terms_compiled_and_eager_equal_the_public_energies():
     """What the runner logs (``Simulation.energy_terms``, compiled with the step) equals
     ``tr.energy_terms`` on a fresh full neighbour search, term by term, on a dense
-    deformed state; the eager simulation's equals it on the same pairs exactly."""
+    deformed state; the eager simulation's equals it on the same pairs (to rounding: the
+    pair energies are summed on the step table in its own layout)."""
     p = ModelParams(N=40, Lambda=10.0)
     comp = _sim(p, tr.init_state(p, seed=6), seed=2, compile=True)
     comp.run(25)
@@ -199,8 +200,46 @@ def test_simulation_energy_terms_compiled_and_eager_equal_the_public_energies():
     eager = _sim(p, comp.state, seed=2)
     eager.rebuild_neighbors()
     same = tr.energy_terms(eager.state, p, pairs=eager.pairs)
-    assert {k: float(v) for k, v in eager.energy_terms().items()} == {
-        k: float(v) for k, v in same.items()}
+    eager_terms = eager.energy_terms()
+    assert set(eager_terms) == set(same)
+    for k in same:
+        assert float(eager_terms[k]) == pytest.approx(float(same[k]), rel=1e-12), k
+
+
+@pytest.mark.parametrize("compile", [False, True])
+def test_record_energies_of_a_new_pair_term_come_from_the_registry(monkeypatch, compile):
+    """A pair term added to the registry (here a soft overlap energy) is in what the
+    runner logs, from its own energy on the step table's padded pairs, equal to the
+    registry's sum on those pairs; the table form still gives core and adhesion."""
+    if compile and not _compiled_available():
+        pytest.skip("torch.compile unavailable")
+    import importlib
+
+    forces = importlib.import_module("torchrings.forces")  # tr.forces is the function
+
+    def soft_energy(g):
+        r = g.distances
+        return (torch.where(g.pairs.other & (r <= g.c.sigma), (g.c.sigma - r) ** 2, 0.0)
+                .sum())
+
+    soft = forces.Term("soft", ("sigma",), lambda g: torch.zeros_like(g.x), soft_energy,
+                       pair_range="sigma")
+    monkeypatch.setattr(forces, "TERMS", (*forces.TERMS, soft))
+    if compile:
+        torch._dynamo.reset()  # the compiled record energies read the registry anew
+    p = ModelParams(N=40, Lambda=10.0)
+    sim = _sim(p, tr.init_state(p, seed=6), seed=2, compile=compile)
+    sim.run(25)
+    got = sim.energy_terms()
+    want = forces.compute_energy_terms(sim.state.positions, sim.pairs, sim.coeffs,
+                                       sim.state.types, sim.state.system)
+    assert set(got) == set(want) == {"perimeter", "area", "core", "adhesion", "wall", "soft"}
+    assert float(want["soft"]) > 0
+    for k in want:
+        assert float(got[k]) == pytest.approx(float(want[k]), rel=1e-12), k
+    monkeypatch.undo()
+    if compile:
+        torch._dynamo.reset()
 
 
 @pytest.mark.skipif(not _compiled_available(), reason="torch.compile unavailable")

@@ -16,6 +16,8 @@ both (``docs/adding_a_term.md``).
   where the native one is not active;
 - :func:`step_force_planes`: pair loop, tension, wall, bonds and area; called by
   :func:`torchrings.integrate.fused_step`.
+- :func:`table_pair_energies`: the core and adhesion energies on the step table (the
+  records' energies, :meth:`torchrings.simulation.Simulation.energy_terms`).
 
 Their numerical constants are :class:`StepConstants` (:func:`step_constants`), a named
 tuple of Python floats: ``torch.compile`` specializes on them as it did on a plain tuple.
@@ -92,6 +94,41 @@ def pair_block(xs: torch.Tensor, ys: torch.Tensor, px: torch.Tensor, py: torch.T
     n_all = cont.sum(0)
     n1 = torch.where(type1, cont, 0.0).sum(0)
     return fx, fy, n1, n_all
+
+
+def table_pair_energies(x: torch.Tensor, sp: tuple[torch.Tensor, ...], c: Coefficients
+                        ) -> dict[str, torch.Tensor]:
+    """The core and adhesion energies of MODEL.md ("Energy") over a step table
+    (:meth:`StepPairs.tensors`) in its own layout: ``eps_c/2 (r/sigma - 1)^2`` for ``r <=
+    sigma`` (every listed pair) and ``eps_adh/2 (r/sigma - 1)^2`` for ``sigma < r <=
+    l_adh`` (other rings), each pair once (the table lists it from both particles).
+
+    The same sums as :func:`torchrings.forces.core_energy` and
+    :func:`~torchrings.forces.adhesion_energy` on :meth:`StepPairs.pair_data` (to
+    rounding: another summation order), without building that padded ``(P, K0 + K1 +
+    K2)`` view: the main part ``(K0, P)`` and each level's ``(K, Q)`` columns are read
+    where they are. What the runner's records log (:meth:`Simulation.energy_terms`).
+    """
+    P = x.shape[0] * x.shape[1]
+    sentinel = x.new_full((1,), SENTINEL_COORD)
+    xs = torch.cat([x[..., 0].reshape(-1), sentinel])
+    ys = torch.cat([x[..., 1].reshape(-1), sentinel])
+    sigma, l_adh = c.sigma, c.l_adh
+    core = adhesion = x.new_zeros(())
+    parts = [(sp[0], None)] + [(sp[i], sp[i + 1]) for i in range(1, len(sp), 3)]
+    for table, rows in parts:  # the main part, then each level's (table, rows)
+        idx, other, _ = unpack_slots(table)
+        px = xs[:P] if rows is None else take(xs, rows)
+        py = ys[:P] if rows is None else take(ys, rows)
+        dx = px - take(xs, idx)
+        dy = py - take(ys, idx)
+        r = torch.sqrt(dx * dx + dy * dy)
+        e = (r / sigma - 1.0) ** 2
+        # a level's unused columns (rows = P) meet the sentinel at r = 0: not a pair
+        real = idx < P
+        core = core + torch.where(real & (r <= sigma), e, 0.0).sum()
+        adhesion = adhesion + torch.where(other & (r > sigma) & (r <= l_adh), e, 0.0).sum()
+    return {"core": 0.25 * c.eps_c * core, "adhesion": 0.25 * c.eps_adh * adhesion}
 
 
 def native_constants(k: StepConstants) -> list[float]:

@@ -22,7 +22,13 @@ results: the same table bit for bit. Used where :func:`build_active` holds (the 
 float32 or float64), by the compiled step and also by the eager one, which then builds
 its table the same way and searches the Verlet list itself only on demand.
 
-Figures: ``benchmarks/RESULTS.md``, issue 19, ninth session.
+**The records.** :func:`ring_contacts` (the ring-neighbour table of the observables,
+from a cell grid) and :func:`ring_components` (its type-1 clusters, by union-find)
+replace the torch search and the vectorised hooking of
+:mod:`torchrings.observables` on the CPU, where :func:`records_active` holds (integer
+results: the same table and labels).
+
+Figures: ``benchmarks/RESULTS.md``, issue 19, ninth and tenth sessions.
 
 :func:`load` builds the C once (with the C compiler, ``$CC`` or ``cc``, about a second)
 into the cache folder ``$TORCHRINGS_CACHE_DIR`` (default ``~/.cache/torchrings``), keyed
@@ -65,6 +71,7 @@ SOURCE = r"""
 #include <immintrin.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 static inline float scalar_max(float a, float b) {
   return (a != a || b != b) ? NAN : (a > b ? a : b);
@@ -344,6 +351,108 @@ void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagge
     for (; k < K0; ++k) main_[k * P + i] = (int32_t)P; /* the sentinel */
   }
 }
+/* ---- the records: the ring-contact table and its clusters (observables.py) ---- */
+#define RING_KERNELS(SUFFIX, REAL)                                                      \
+int64_t ring_contacts_##SUFFIX(const REAL* cx, const REAL* cy, const int64_t* sys,      \
+                               int64_t R, int64_t B, double cut2, double cell,          \
+                               int64_t max_cells, int64_t W, int64_t threads,           \
+                               int64_t* table) {                                        \
+  /* the rings j != i with (x_j - x_i)^2 + (y_j - y_i)^2 <= cut2 (in REAL, cut2 rounded \
+     to REAL as torch rounds a Python scalar) and sys[j] == sys[i], as the (R, W) table \
+     (rows ascending, padded with R); returns the largest count of a row (a row longer  \
+     than W is cut: call again with W that large). Candidates come from a grid of cells \
+     of side `cell` per system (a 3 x 3 stencil); -1 when the grid would have more than \
+     max_cells cells, -2 when out of memory. */                                         \
+  const REAL c2 = (REAL)cut2;                                                           \
+  double x0 = INFINITY, y0 = INFINITY, x1 = -INFINITY, y1 = -INFINITY;                  \
+  for (int64_t i = 0; i < R; ++i) {                                                     \
+    const double x = (double)cx[i], y = (double)cy[i];                                  \
+    x0 = x < x0 ? x : x0; x1 = x > x1 ? x : x1;                                         \
+    y0 = y < y0 ? y : y0; y1 = y > y1 ? y : y1;                                         \
+  }                                                                                     \
+  const double gx = floor((x1 - x0) / cell) + 1.0, gy = floor((y1 - y0) / cell) + 1.0;  \
+  if (!(gx * gy * (double)B <= (double)max_cells)) return -1;                           \
+  const int64_t G0 = (int64_t)gx, G1 = (int64_t)gy, ncell = B * G0 * G1;                \
+  int64_t* cell_of = malloc(sizeof(int64_t) * (size_t)(4 * R + ncell + 1));            \
+  REAL* sorted = malloc(sizeof(REAL) * (size_t)(2 * R + 1));                            \
+  if (cell_of == NULL || sorted == NULL) { free(cell_of); free(sorted); return -2; }    \
+  int64_t* order = cell_of + R;                                                         \
+  int64_t* ix_of = order + R;                                                           \
+  int64_t* iy_of = ix_of + R;                                                           \
+  int64_t* head = iy_of + R; /* ncell + 1 starts */                                     \
+  for (int64_t c = 0; c <= ncell; ++c) head[c] = 0;                                     \
+  for (int64_t i = 0; i < R; ++i) {                                                     \
+    int64_t ix = (int64_t)floor(((double)cx[i] - x0) / cell);                           \
+    int64_t iy = (int64_t)floor(((double)cy[i] - y0) / cell);                           \
+    ix_of[i] = ix < 0 ? 0 : (ix >= G0 ? G0 - 1 : ix);                                   \
+    iy_of[i] = iy < 0 ? 0 : (iy >= G1 ? G1 - 1 : iy);                                   \
+    cell_of[i] = ((sys ? sys[i] : 0) * G0 + ix_of[i]) * G1 + iy_of[i];                  \
+    ++head[cell_of[i] + 1];                                                             \
+  }                                                                                     \
+  for (int64_t c = 0; c < ncell; ++c) head[c + 1] += head[c];                           \
+  for (int64_t i = 0; i < R; ++i) order[head[cell_of[i]]++] = i; /* ascending in cell */\
+  for (int64_t c = ncell; c > 0; --c) head[c] = head[c - 1];                            \
+  head[0] = 0;                                                                          \
+  REAL* sx = sorted;                                                                    \
+  REAL* sy = sorted + R;                                                                \
+  for (int64_t m = 0; m < R; ++m) { sx[m] = cx[order[m]]; sy[m] = cy[order[m]]; }       \
+  int64_t widest = 0;                                                                   \
+  _Pragma("omp parallel for if (threads > 1) num_threads(threads) reduction(max: widest)") \
+  for (int64_t i = 0; i < R; ++i) {                                                     \
+    const int64_t ix = ix_of[i], iy = iy_of[i], base = cell_of[i] - ix * G1 - iy;       \
+    const REAL xi = cx[i], yi = cy[i];                                                  \
+    int64_t* row = table + i * W;                                                       \
+    int64_t k = 0;                                                                      \
+    for (int64_t ax = ix - 1; ax <= ix + 1; ++ax) {                                     \
+      if (ax < 0 || ax >= G0) continue;                                                 \
+      const int64_t lo = iy > 0 ? iy - 1 : 0, hi = iy + 1 < G1 ? iy + 1 : G1 - 1;       \
+      /* the cells (ax, lo..hi) are consecutive: one run of sorted rings */             \
+      for (int64_t m = head[base + ax * G1 + lo]; m < head[base + ax * G1 + hi + 1]; ++m) { \
+        const REAL dx = sx[m] - xi, dy = sy[m] - yi;                                    \
+        if (!(dx * dx + dy * dy <= c2)) continue;                                       \
+        const int64_t j = order[m];                                                     \
+        if (j == i) continue;                                                           \
+        if (k < W) {                                                                    \
+          int64_t q = k; /* insertion: the row stays ascending */                       \
+          while (q > 0 && row[q - 1] > j) { row[q] = row[q - 1]; --q; }                 \
+          row[q] = j;                                                                   \
+        }                                                                               \
+        ++k;                                                                            \
+      }                                                                                 \
+    }                                                                                   \
+    for (int64_t q = k; q < W; ++q) row[q] = R;                                         \
+    widest = k > widest ? k : widest;                                                   \
+  }                                                                                     \
+  free(cell_of);                                                                        \
+  free(sorted);                                                                         \
+  return widest;                                                                        \
+}
+
+RING_KERNELS(f32, float)
+RING_KERNELS(f64, double)
+
+static int64_t root_of(int64_t* parent, int64_t a) {
+  while (parent[a] != a) { parent[a] = parent[parent[a]]; a = parent[a]; }
+  return a;
+}
+
+void ring_components(const int64_t* table, int64_t R, int64_t W, const uint8_t* active,
+                     int64_t* labels) {
+  /* union-find over the edges of `table` (R, W) between two active rings, each root
+     the smallest ring of its tree; labels: that root, -1 for an inactive ring */
+  for (int64_t i = 0; i < R; ++i) labels[i] = i;
+  for (int64_t i = 0; i < R; ++i) {
+    if (!active[i]) continue;
+    for (int64_t k = 0; k < W; ++k) {
+      const int64_t j = table[i * W + k];
+      if (j < 0 || j >= R || !active[j]) continue;
+      const int64_t a = root_of(labels, i), b = root_of(labels, j);
+      if (a < b) labels[b] = a; else if (b < a) labels[a] = b;
+    }
+  }
+  for (int64_t i = 0; i < R; ++i) if (active[i]) labels[i] = root_of(labels, i);
+  for (int64_t i = 0; i < R; ++i) if (!active[i]) labels[i] = -1;
+}
 """
 
 #: Compiler flags: AVX2 (no ``-march=native``, so that a cache folder shared by the
@@ -441,6 +550,12 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
         getattr(lib, name).restype = None
     lib.table_fill.argtypes = [vp] * 4 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64, vp]
     lib.table_fill.restype = None
+    for name in ("ring_contacts_f32", "ring_contacts_f64"):
+        getattr(lib, name).argtypes = [vp] * 3 + [i64] * 2 + [ctypes.c_double] * 2 + \
+            [i64] * 3 + [vp]
+        getattr(lib, name).restype = i64
+    lib.ring_components.argtypes = [vp, i64, i64, vp, vp]
+    lib.ring_components.restype = None
     return lib
 
 
@@ -721,3 +836,68 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
                     _array(ctypes.c_void_p, [s.data_ptr() for s in slots]),
                     torch.get_num_threads(), inverse.data_ptr())
     return main, tables
+
+
+# ---------------------------------------------------------------------- the records
+def records_active(t: torch.Tensor) -> bool:
+    """Whether the records' ring-contact table and clusters on tensors like ``t`` run
+    :func:`ring_contacts` and :func:`ring_components`: loaded, enabled, CPU (integer
+    results: the same as the torch code of :mod:`torchrings.observables`). Loads the
+    kernel on first use (:func:`load`)."""
+    return t.device.type == "cpu" and _enabled and load()
+
+
+#: Row width of :func:`ring_contacts`' first call (a dense packing has about 6 ring
+#: neighbours; a wider row costs one more call).
+RING_CONTACTS_WIDTH = 32
+
+#: Cells the ring-contact grid may have per ring (beyond it, e.g. a ring far outside the
+#: arena, :func:`ring_contacts` declines and the torch search runs).
+GRID_CELLS_PER_RING = 4
+
+
+def ring_contacts(centres: torch.Tensor, cutoff: float,
+                  system: torch.Tensor | None, n_systems: int) -> torch.Tensor | None:
+    """The ring-neighbour table of :func:`torchrings.observables.ring_neighbor_table`
+    in C: the rings ``k != j`` of the same replica with ``(X_k - X_j)^2 + (Y_k - Y_j)^2
+    <= cutoff^2``, computed in the centres' dtype as the torch code computes it, rows
+    ascending, padded with ``R``, ``max(widest row, 1)`` wide (int64). Candidates come
+    from a grid of cells a little wider than ``cutoff``, per replica, with a 3 x 3
+    stencil. None where the grid would be too large (the caller then searches in
+    torch)."""
+    R = centres.shape[0]
+    if centres.dtype not in (torch.float32, torch.float64) or R == 0:
+        return None
+    c = centres.detach()
+    cx, cy = c[:, 0].contiguous(), c[:, 1].contiguous()
+    sys = None if system is None else system.to(torch.int64).contiguous()
+    kernel = _lib.ring_contacts_f32 if c.dtype == torch.float32 else _lib.ring_contacts_f64
+    cell = cutoff * (1.0 + 1e-5) + 1e-12  # covers the rounding of the accepted pairs
+    args = (cx.data_ptr(), cy.data_ptr(), None if sys is None else sys.data_ptr(), R,
+            n_systems if sys is not None else 1, cutoff * cutoff, cell,
+            GRID_CELLS_PER_RING * R + 4096)
+    W = RING_CONTACTS_WIDTH
+    for _ in range(2):  # one call, a second only if some row is wider than the guess
+        table = torch.empty(R, W, dtype=torch.int64)
+        widest = kernel(*args, W, torch.get_num_threads(), table.data_ptr())
+        if widest < -1:
+            raise MemoryError("native.ring_contacts: out of memory for the cell grid")
+        if widest < 0:
+            return None
+        if widest <= W:
+            break
+        W = int(widest)
+    table = table[:, :max(int(widest), 1)].contiguous()
+    return table
+
+
+def ring_components(table: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+    """:func:`torchrings.observables.connected_components` in C (union-find): for each
+    active ring the smallest ring of its component under ``table``'s edges between
+    active rings, -1 for the others."""
+    R, W = table.shape
+    t = _ptr(table.contiguous(), torch.int64, "table", "ring_components")
+    flags = active.to(torch.bool).contiguous()
+    labels = torch.empty(R, dtype=torch.int64)
+    _lib.ring_components(t, R, W, flags.data_ptr(), labels.data_ptr())
+    return labels

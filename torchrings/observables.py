@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from . import native
 from .neighbors import radius_table, replica_offsets
 from .params import ModelParams
 from .state import RingState
@@ -120,6 +121,10 @@ def ring_neighbor_table(centres: torch.Tensor, cutoff: float,
         raise ValueError(f"{int(bad.sum())} ring centre(s) are not finite (first: ring "
                          f"{int(torch.nonzero(bad)[0])}); the state has diverged")
     by_system = system is not None  # else one system: nothing to check
+    if native.records_active(c):  # the same table, from a cell grid in C
+        table = native.ring_contacts(c, cutoff, system, n_systems)
+        if table is not None:
+            return table
     if system is None:
         system = torch.zeros(R, dtype=torch.int64, device=device)
     pts = c
@@ -169,6 +174,8 @@ def connected_components(table: torch.Tensor, active: torch.Tensor) -> torch.Ten
     parent = torch.arange(R, device=device)
     if R == 0:
         return parent
+    if native.records_active(table):  # the same labels, by union-find in C
+        return native.ring_components(table, active)
     act_pad = torch.cat([active, active.new_zeros(1)])
     edge = (table < R) & active[:, None] & act_pad[table]
     u = torch.arange(R, device=device)[:, None].expand_as(table)[edge]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
@@ -9,16 +10,19 @@ import torch
 
 from . import compile_options, native
 from .forces import (
+    ADHESION,
+    CORE,
     Coefficients,
+    Geometry,
     PairData,
     as_param_list,
+    cached_property,
     coefficients,
-    compute_energy_terms,
     energy_terms,
     same_ring_range,
 )
 from .integrate import compiled_step, fused_step
-from .kernels import EAGER_BLOCK, step_constants
+from .kernels import EAGER_BLOCK, step_constants, table_pair_energies
 from .neighbors import SKIN_RANGE, SPEED_MARGIN, VerletList  # noqa: F401  (SPEED_MARGIN: was here)
 from .params import ModelParams
 from .state import RingState
@@ -47,14 +51,45 @@ class Divergence(RuntimeError):
 STEP_TABLE_VERSION = 2
 
 
+class _StepTableGeometry(Geometry):
+    """A :class:`~torchrings.forces.Geometry` on a step table whose padded pairs
+    (:meth:`StepPairs.pair_data`) are derived on first use: only a pair term without a
+    table form (:data:`TABLE_ENERGIES`), such as a user's new one, reads them."""
+
+    def __init__(self, x: torch.Tensor, types: torch.Tensor, system: torch.Tensor,
+                 table: tuple[torch.Tensor, ...], c: Coefficients) -> None:
+        self.x, self.types, self.system, self.c, self._table = x, types, system, c, table
+
+    @cached_property
+    def pairs(self) -> PairData:
+        return StepPairs.from_tensors(self._table).pair_data()
+
+
+#: The registry's module (``torchrings.forces`` as an attribute of the package is the
+#: public function of that name): its ``TERMS`` is read at each call, so that a term
+#: registered at run time is logged too.
+_REGISTRY = importlib.import_module(f"{__package__}.forces")
+
+#: The registry's terms whose energies :func:`~torchrings.kernels.table_pair_energies`
+#: computes on the step table (by identity: a replaced or new term takes the registry's
+#: energy on the padded pairs instead).
+TABLE_ENERGIES = (CORE, ADHESION)
+
+
 def _table_energy_terms(x: torch.Tensor, table: tuple[torch.Tensor, ...], c: Coefficients,
                         types: torch.Tensor, system: torch.Tensor
                         ) -> dict[str, torch.Tensor]:
-    """:func:`compute_energy_terms` on the pairs of a :class:`StepPairs` given by its
-    :meth:`StepPairs.tensors`: the compiled record's energies, in one graph with
-    :meth:`StepPairs.pair_data`."""
-    pairs = StepPairs.from_tensors(table).pair_data()
-    return compute_energy_terms(x, pairs, c, types, system)
+    """Every conservative energy of :data:`~torchrings.forces.TERMS` on the pairs of a
+    step table given by :meth:`StepPairs.tensors`: the pair terms of
+    :data:`TABLE_ENERGIES` by :func:`~torchrings.kernels.table_pair_energies` in the
+    table's own layout, every other term by its registry energy (on the padded pairs,
+    derived only if one reads them). Equal to :func:`compute_energy_terms` on
+    :meth:`StepPairs.pair_data` to rounding; the compiled record's energies, in one
+    graph."""
+    g = _StepTableGeometry(x, types, system, table, c)
+    fast = table_pair_energies(x, table, c)
+    return {t.name: fast[t.name] if any(t is f for f in TABLE_ENERGIES) else t.energy(g)
+            for t in _REGISTRY.TERMS if t.energy is not None}
 
 
 class Simulation:
@@ -168,19 +203,19 @@ class Simulation:
         tensor per term of :data:`torchrings.forces.TERMS`, summed over replicas) on the
         step's pairs (:attr:`pairs`): what the runner logs at each record.
 
-        Equal to ``torchrings.energy_terms(sim.state, sim.params_list, sim.pairs)``; with
-        ``compile=True`` computed by one compiled function (recompiled only when the
-        table's layout changes), so equal to rounding. Before the first step (no table
-        yet) the pairs come from a search of their own, which leaves the Verlet list as
-        it is.
+        Equal to ``torchrings.energy_terms(sim.state, sim.params_list, sim.pairs)`` to
+        rounding: the core and adhesion energies are summed on the step table in its own
+        layout (:func:`~torchrings.kernels.table_pair_energies`), the other terms by the
+        registry; with ``compile=True`` by one compiled function (recompiled only when
+        the table's layout changes). Before the first step (no table yet) the pairs come
+        from a search of their own, which leaves the Verlet list as it is.
         """
         s = self.state
         if self.step_pairs is None:  # before the first step: a search of its own
             return energy_terms(s, self.params_list)
-        if self.compiled:  # the table's pairs are derived inside the compiled graph
-            return compile_options.compiled("energies", _table_energy_terms)(
-                s.positions, self.step_pairs.tensors(), self.coeffs, s.types, s.system)
-        return compute_energy_terms(s.positions, self.pairs, self.coeffs, s.types, s.system)
+        fn = (compile_options.compiled("energies", _table_energy_terms) if self.compiled
+              else _table_energy_terms)
+        return fn(s.positions, self.step_pairs.tensors(), self.coeffs, s.types, s.system)
 
     def rebuild_neighbors(self, at: torch.Tensor | None = None) -> None:
         """Rebuild the Verlet list now (also done automatically when needed), from the
