@@ -333,3 +333,27 @@ def test_ring_contacts_rows_wider_than_the_first_guess():
         want = obs.ring_neighbor_table(c, 2.5)
     assert want.shape[1] > native.RING_CONTACTS_WIDTH
     assert torch.equal(native.ring_contacts(c, 2.5, None, 1), want)
+
+
+def test_ring_contacts_and_components_take_what_the_torch_code_takes():
+    """Replica ids beyond ``n_systems`` (the public function's default of 1), int32 tables
+    and bad input: the C paths answer as the torch code does (found by review: the grid
+    was sized by ``n_systems`` and read out of bounds)."""
+    import importlib
+
+    obs = importlib.import_module("torchrings.observables")
+    gen = torch.Generator().manual_seed(4)
+    c = torch.rand(200, 2, generator=gen, dtype=torch.float64) * 20
+    system = torch.arange(200) % 2  # two replicas, n_systems left at 1
+    with native.disabled():
+        want = obs.ring_neighbor_table(c, 2.0, system)
+    assert torch.equal(obs.ring_neighbor_table(c, 2.0, system), want)
+    assert native.ring_contacts(c, -1.0, None, 1) is None  # the torch code's business
+    active = torch.rand(200, generator=gen) < 0.5
+    with native.disabled():
+        labels = obs.connected_components(want, active)
+    assert torch.equal(obs.connected_components(want.to(torch.int32), active), labels)
+    with pytest.raises(ValueError, match="active must be"):
+        native.ring_components(want, active[:10])
+    with pytest.raises(IndexError, match="beyond the sentinel"):
+        native.ring_components(want.clamp(min=0) + 500, active)

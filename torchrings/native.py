@@ -863,19 +863,28 @@ def ring_contacts(centres: torch.Tensor, cutoff: float,
     <= cutoff^2``, computed in the centres' dtype as the torch code computes it, rows
     ascending, padded with ``R``, ``max(widest row, 1)`` wide (int64). Candidates come
     from a grid of cells a little wider than ``cutoff``, per replica, with a 3 x 3
-    stencil. None where the grid would be too large (the caller then searches in
-    torch)."""
+    stencil. None where the grid would be too large, or for input the torch search
+    handles itself (a negative cutoff or replica id): the caller then searches in
+    torch."""
+    if _lib is None:
+        raise RuntimeError("torchrings.native.ring_contacts: the kernel is not loaded (load())")
     R = centres.shape[0]
-    if centres.dtype not in (torch.float32, torch.float64) or R == 0:
-        return None
+    if (centres.dtype not in (torch.float32, torch.float64) or R == 0
+            or centres.shape != (R, 2) or not cutoff >= 0):
+        return None  # the torch search answers (or raises) for these
     c = centres.detach()
     cx, cy = c[:, 0].contiguous(), c[:, 1].contiguous()
-    sys = None if system is None else system.to(torch.int64).contiguous()
+    B = 1
+    sys = None
+    if system is not None:
+        sys = system.to(torch.int64).contiguous()
+        if sys.shape != (R,) or int(sys.min()) < 0:
+            return None
+        B = int(sys.max()) + 1  # the grid's replicas: whatever ids the rings carry
     kernel = _lib.ring_contacts_f32 if c.dtype == torch.float32 else _lib.ring_contacts_f64
     cell = cutoff * (1.0 + 1e-5) + 1e-12  # covers the rounding of the accepted pairs
-    args = (cx.data_ptr(), cy.data_ptr(), None if sys is None else sys.data_ptr(), R,
-            n_systems if sys is not None else 1, cutoff * cutoff, cell,
-            GRID_CELLS_PER_RING * R + 4096)
+    args = (cx.data_ptr(), cy.data_ptr(), None if sys is None else sys.data_ptr(), R, B,
+            cutoff * cutoff, cell, GRID_CELLS_PER_RING * R + 4096)
     W = RING_CONTACTS_WIDTH
     for _ in range(2):  # one call, a second only if some row is wider than the guess
         table = torch.empty(R, W, dtype=torch.int64)
@@ -895,8 +904,17 @@ def ring_components(table: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
     """:func:`torchrings.observables.connected_components` in C (union-find): for each
     active ring the smallest ring of its component under ``table``'s edges between
     active rings, -1 for the others."""
+    if _lib is None:
+        raise RuntimeError("torchrings.native.ring_components: the kernel is not loaded "
+                           "(load())")
     R, W = table.shape
-    t = _ptr(table.contiguous(), torch.int64, "table", "ring_components")
+    if active.shape != (R,):
+        raise ValueError(f"ring_components: active must be ({R},), got {tuple(active.shape)}")
+    table = table.to(torch.int64).contiguous()
+    if table.numel() and int(table.max()) > R:
+        raise IndexError(f"ring_components: a table entry {int(table.max())} is beyond the "
+                         f"sentinel {R}")
+    t = _ptr(table, torch.int64, "table", "ring_components")
     flags = active.to(torch.bool).contiguous()
     labels = torch.empty(R, dtype=torch.int64)
     _lib.ring_components(t, R, W, flags.data_ptr(), labels.data_ptr())

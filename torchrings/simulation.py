@@ -57,11 +57,15 @@ class _StepTableGeometry(Geometry):
     table form (:data:`TABLE_ENERGIES`), such as a user's new one, reads them."""
 
     def __init__(self, x: torch.Tensor, types: torch.Tensor, system: torch.Tensor,
-                 table: tuple[torch.Tensor, ...], c: Coefficients) -> None:
+                 table: tuple[torch.Tensor, ...], c: Coefficients,
+                 pairs: Callable[[], PairData] | None = None) -> None:
         self.x, self.types, self.system, self.c, self._table = x, types, system, c, table
+        self._padded = pairs
 
     @cached_property
     def pairs(self) -> PairData:
+        if self._padded is not None:  # the simulation's own (eager: cached between calls)
+            return self._padded()
         return StepPairs.from_tensors(self._table).pair_data()
 
 
@@ -77,7 +81,8 @@ TABLE_ENERGIES = (CORE, ADHESION)
 
 
 def _table_energy_terms(x: torch.Tensor, table: tuple[torch.Tensor, ...], c: Coefficients,
-                        types: torch.Tensor, system: torch.Tensor
+                        types: torch.Tensor, system: torch.Tensor,
+                        pairs: Callable[[], PairData] | None = None
                         ) -> dict[str, torch.Tensor]:
     """Every conservative energy of :data:`~torchrings.forces.TERMS` on the pairs of a
     step table given by :meth:`StepPairs.tensors`: the pair terms of
@@ -85,8 +90,9 @@ def _table_energy_terms(x: torch.Tensor, table: tuple[torch.Tensor, ...], c: Coe
     table's own layout, every other term by its registry energy (on the padded pairs,
     derived only if one reads them). Equal to :func:`compute_energy_terms` on
     :meth:`StepPairs.pair_data` to rounding; the compiled record's energies, in one
-    graph."""
-    g = _StepTableGeometry(x, types, system, table, c)
+    graph. ``pairs`` gives the padded pairs where the caller has them (else they are
+    derived from ``table``)."""
+    g = _StepTableGeometry(x, types, system, table, c, pairs)
     fast = table_pair_energies(x, table, c)
     return {t.name: fast[t.name] if any(t is f for f in TABLE_ENERGIES) else t.energy(g)
             for t in _REGISTRY.TERMS if t.energy is not None}
@@ -213,9 +219,12 @@ class Simulation:
         s = self.state
         if self.step_pairs is None:  # before the first step: a search of its own
             return energy_terms(s, self.params_list)
-        fn = (compile_options.compiled("energies", _table_energy_terms) if self.compiled
-              else _table_energy_terms)
-        return fn(s.positions, self.step_pairs.tensors(), self.coeffs, s.types, s.system)
+        table = self.step_pairs.tensors()
+        if self.compiled:  # the padded pairs, if a term reads them, derived in the graph
+            return compile_options.compiled("energies", _table_energy_terms)(
+                s.positions, table, self.coeffs, s.types, s.system)
+        return _table_energy_terms(s.positions, table, self.coeffs, s.types, s.system,
+                                   lambda: self.pairs)
 
     def rebuild_neighbors(self, at: torch.Tensor | None = None) -> None:
         """Rebuild the Verlet list now (also done automatically when needed), from the
