@@ -357,3 +357,22 @@ def test_ring_contacts_and_components_take_what_the_torch_code_takes():
         native.ring_components(want, active[:10])
     with pytest.raises(IndexError, match="beyond the sentinel"):
         native.ring_components(want.clamp(min=0) + 500, active)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cell_runs_equal_the_torch_sort_and_runs(dtype):
+    """The C cell sort and stencil runs give :func:`neighbors.cell_runs`' order, sorted
+    coordinates, starts and lengths exactly, on a dense simulated state (many points per
+    cell, points on the grid's edges) and on points sharing one cell."""
+    from torchrings import neighbors as nb
+
+    p = ModelParams(N=80, Lambda=10.0)
+    sim = tr.Simulation(p, tr.init_state(p, seed=3, dtype=dtype), seed=3)
+    sim.run(20)
+    pts = sim.state.positions.reshape(-1, 2)
+    crowd = torch.full((50, 2), 0.25, dtype=dtype)
+    for points in (pts, crowd, torch.cat([pts, crowd])):
+        want = nb.cell_runs(points, 2.3)
+        got = native.cell_runs(points, 2.3)
+        assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
+        assert got[0].dtype == torch.int32 and got[1].dtype == dtype

@@ -351,6 +351,55 @@ void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagge
     for (; k < K0; ++k) main_[k * P + i] = (int32_t)P; /* the sentinel */
   }
 }
+/* ---- the table build's cell sort and stencil runs (neighbors.cell_runs) ---- */
+#define CELL_RUNS(SUFFIX, REAL)                                                         \
+int64_t cell_runs_##SUFFIX(const REAL* pts, const int32_t* cid, int64_t P, int64_t ncx, \
+                           int64_t ncy, int64_t reach, int64_t threads, int32_t* order, \
+                           REAL* sx, REAL* sy, int32_t* start, int32_t* length,         \
+                           int32_t* starts, int32_t* ends) {                            \
+  /* the stable counting sort of the points by cell id (row major, ncx x ncy), the     \
+     sorted coordinates, each cell's first and one-past-last sorted position, and per  \
+     sorted point the run (start, length) of each of its 2 reach + 1 stencil rows, as  \
+     neighbors.cell_sort and stencil_runs give them; -2 when out of memory */           \
+  const int64_t ncell = ncx * ncy;                                                      \
+  int32_t* cursor = malloc(sizeof(int32_t) * (size_t)(ncell > 0 ? ncell : 1));          \
+  if (cursor == NULL) return -2;                                                        \
+  for (int64_t c = 0; c < ncell; ++c) ends[c] = 0;                                      \
+  for (int64_t i = 0; i < P; ++i) ++ends[cid[i]];                                       \
+  int32_t total = 0;                                                                    \
+  for (int64_t c = 0; c < ncell; ++c) {                                                 \
+    starts[c] = total;                                                                  \
+    cursor[c] = total;                                                                  \
+    total += ends[c];                                                                   \
+    ends[c] = total;                                                                    \
+  }                                                                                     \
+  for (int64_t i = 0; i < P; ++i) {                                                     \
+    const int32_t q = cursor[cid[i]]++;                                                 \
+    order[q] = (int32_t)i;                                                              \
+    sx[q] = pts[2 * i];                                                                 \
+    sy[q] = pts[2 * i + 1];                                                             \
+  }                                                                                     \
+  free(cursor);                                                                         \
+  const int32_t nx = (int32_t)ncx, ny = (int32_t)ncy, rc = (int32_t)reach;              \
+  _Pragma("omp parallel for if (threads > 1) num_threads(threads) schedule(static)")    \
+  for (int64_t q = 0; q < P; ++q) {                                                     \
+    const int32_t sc = cid[order[q]], scy = sc / nx, scx = sc - scy * nx;               \
+    const int32_t left = scx - rc > 0 ? scx - rc : 0;                                   \
+    const int32_t right = scx + rc < nx - 1 ? scx + rc : nx - 1;                        \
+    for (int32_t d = 0; d <= 2 * rc; ++d) {                                             \
+      const int32_t ry = scy + d - rc;                                                  \
+      const int32_t row = (ry < 0 ? 0 : (ry > ny - 1 ? ny - 1 : ry)) * nx;              \
+      const int32_t s0 = starts[left + row];                                            \
+      start[d * P + q] = s0;                                                            \
+      length[d * P + q] = (ry >= 0 && ry < ny) ? ends[right + row] - s0 : 0;            \
+    }                                                                                   \
+  }                                                                                     \
+  return 0;                                                                             \
+}
+
+CELL_RUNS(f32, float)
+CELL_RUNS(f64, double)
+
 /* ---- the records: the ring-contact table and its clusters (observables.py) ---- */
 #define RING_KERNELS(SUFFIX, REAL)                                                      \
 int64_t ring_contacts_##SUFFIX(const REAL* cx, const REAL* cy, const int64_t* sys,      \
@@ -467,11 +516,12 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
 #: :func:`torchrings.step_table.unpack_slots` with the slot codes and
 #: :func:`~torchrings.step_table.overflow_columns`, and the table build's passes
 #: (:func:`torchrings.step_table._candidates`, ``_count_pass``, ``_pop_lowest``,
-#: ``_fill_pass``: the keep rule, the counts, the slot order).
+#: ``_fill_pass``: the keep rule, the counts, the slot order; the cell sort and stencil
+#: runs, :func:`torchrings.neighbors.cell_sort` and :func:`~torchrings.neighbors.stencil_runs`).
 #: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
 #: (with a warning) until the C has the term too and this line the new value: so a new
 #: pair term is never silently left out of the step.
-MIRRORED = "c5a9c47558ecea63:52d0bd90a86e5172:35bab0b260a8bba3"
+MIRRORED = "c5a9c47558ecea63:52d0bd90a86e5172:0ed4f002c681ffc7"
 
 #: The float32 count pass: ``"avx2"`` (8 particles a vector) or ``"scalar"`` (the
 #: reference loop; tests compare the two).
@@ -555,6 +605,9 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
             [i64] * 3 + [vp]
         getattr(lib, name).restype = i64
     lib.ring_components.argtypes = [vp, i64, i64, vp, vp]
+    for name in ("cell_runs_f32", "cell_runs_f64"):
+        getattr(lib, name).argtypes = [vp] * 2 + [i64] * 5 + [vp] * 7
+        getattr(lib, name).restype = i64
     lib.ring_components.restype = None
     return lib
 
@@ -574,6 +627,7 @@ def fingerprint() -> str:
     """The fingerprint of the code the C loops mirror (see :data:`MIRRORED`): the pair
     loop and the slot layout, then the table build's keep rule and slot order."""
     from . import kernels
+    from . import neighbors as nb
     from . import step_table as st
 
     def digest(*parts: object) -> str:
@@ -584,7 +638,8 @@ def fingerprint() -> str:
     return ":".join((digest(kernels.pair_block, kernels.table_sums, kernels.step_table_sums),
                      digest(st.unpack_slots, st.overflow_columns, codes),
                      digest(st._candidates, st._count_pass, st._pop_lowest, st._fill_pass,
-                            st.TAG_BIT, st.ROWS)))
+                            st.TAG_BIT, st.ROWS, nb.cell_sort, nb.stencil_runs,
+                            nb.CELLS_PER_CUTOFF)))
 
 
 def _self_check() -> str | None:
@@ -780,6 +835,38 @@ def _ptr(t: torch.Tensor, dtype: torch.dtype, name: str, op: str = "native table
                         f"tensor, got {t.dtype} on {t.device}"
                         f"{'' if t.is_contiguous() else ', not contiguous'}")
     return t.data_ptr()
+
+
+def cell_runs(points: torch.Tensor, radius: float
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`torchrings.neighbors.cell_runs` of ``(P, 2)`` float32 or float64 CPU points,
+    with the sort (a stable counting sort by cell) and the stencil runs in C:
+    ``(order, sx, sy, start, length)``, the same integers and coordinates. The cells are
+    :func:`torchrings.neighbors.cell_ids`' (in torch, so that every point falls in the
+    cell the torch code puts it in)."""
+    from .neighbors import CELLS_PER_CUTOFF, cell_ids
+
+    P = points.shape[0]
+    if points.dtype not in (torch.float32, torch.float64) or points.shape != (P, 2):
+        raise TypeError(f"native cell_runs: points must be (P, 2) float32 or float64, got "
+                        f"{tuple(points.shape)} {points.dtype}")
+    pts = points.detach().contiguous()
+    cid, ncx, ncy = cell_ids(pts, radius)
+    cid = cid.contiguous()
+    rows = 2 * CELLS_PER_CUTOFF + 1
+    order = torch.empty(P, dtype=torch.int32)
+    sx, sy = torch.empty(P, dtype=pts.dtype), torch.empty(P, dtype=pts.dtype)
+    start = torch.empty(rows, P, dtype=torch.int32)
+    length = torch.empty(rows, P, dtype=torch.int32)
+    starts = torch.empty(ncx * ncy, dtype=torch.int32)
+    ends = torch.empty(ncx * ncy, dtype=torch.int32)
+    kernel = _lib.cell_runs_f32 if pts.dtype == torch.float32 else _lib.cell_runs_f64
+    done = kernel(pts.data_ptr(), cid.data_ptr(), P, ncx, ncy, CELLS_PER_CUTOFF,
+                  torch.get_num_threads(), order.data_ptr(), sx.data_ptr(), sy.data_ptr(),
+                  start.data_ptr(), length.data_ptr(), starts.data_ptr(), ends.data_ptr())
+    if done < 0:
+        raise MemoryError("native cell_runs: out of memory")
+    return order, sx, sy, start, length
 
 
 def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,

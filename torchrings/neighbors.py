@@ -94,16 +94,10 @@ def check_finite(points: torch.Tensor) -> None:
                          "(is dt too large for the stiffness?)")
 
 
-def cell_sort(points: torch.Tensor, radius: float
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
-                         torch.Tensor]:
-    """Sort ``(P, 2)`` points by cell (cells ``radius / CELLS_PER_CUTOFF`` wide).
-
-    Returns ``(order, sorted_points, sorted_cell, shape, starts, ends)``: the stable
-    cell-sorted order (int64), the points in that order, their cell ids (int32, row
-    major), ``shape = (ncx, ncy)`` (int64 tensor) and the first and one-past-last sorted
-    position of each cell (int32). The first half of :func:`cell_runs`.
-    """
+def cell_ids(points: torch.Tensor, radius: float) -> tuple[torch.Tensor, int, int]:
+    """The cell of each of ``(P, 2)`` points (cells ``radius / CELLS_PER_CUTOFF`` wide,
+    from the points' lower left corner): ``(cid, ncx, ncy)``, ``cid`` int32 row major
+    (``x + ncx y``) on an ``ncx x ncy`` grid."""
     cell = float(radius) / CELLS_PER_CUTOFF
     lo = points.min(dim=0).values
     cxy = torch.floor((points - lo) / cell).to(torch.int32)
@@ -112,11 +106,25 @@ def cell_sort(points: torch.Tensor, radius: float
     if ncx * ncy >= 1 << 31:
         raise ValueError(f"{ncx} x {ncy} cells of width {cell:g}: too many for int32 cell "
                          "ids (are the points spread over a huge area?)")
-    cid = cxy[:, 0] + ncx * cxy[:, 1]
+    return cxy[:, 0] + ncx * cxy[:, 1], ncx, ncy
+
+
+def cell_sort(points: torch.Tensor, radius: float
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                         torch.Tensor]:
+    """Sort ``(P, 2)`` points by cell (:func:`cell_ids`).
+
+    Returns ``(order, sorted_points, sorted_cell, shape, starts, ends)``: the stable
+    cell-sorted order (int64), the points in that order, their cell ids (int32, row
+    major), ``shape = (ncx, ncy)`` (int64 tensor) and the first and one-past-last sorted
+    position of each cell (int32). The first half of :func:`cell_runs`.
+    """
+    cid, ncx, ncy = cell_ids(points, radius)
     scid, order = torch.sort(cid, stable=True)
     counts = torch.bincount(cid, minlength=ncx * ncy)
     ends = torch.cumsum(counts, 0).to(torch.int32)
     starts = ends - counts.to(torch.int32)
+    shape = torch.tensor([ncx, ncy], dtype=torch.int64, device=points.device)
     return order, points.index_select(0, order), scid, shape, starts, ends
 
 

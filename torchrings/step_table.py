@@ -516,9 +516,9 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     """:class:`StepPairs` of ``(R, n, 2)`` positions, equal to
     ``step_pairs(*neighbor_pairs(...))`` (replicas placed ``margin`` apart; ``adapt`` as
     there), or None when the packing is too dense for one word per run (the caller then
-    builds eagerly). The count and fill passes run in C where
-    :func:`torchrings.native.build_active` (the eager step uses this build only then,
-    with ``compile_runs=False``: the stencil runs eager, nothing compiled)."""
+    builds eagerly). The cell sort, the stencil runs and the count and fill passes run
+    in C where :func:`torchrings.native.build_active` (the eager step uses this build
+    only then, with ``compile_runs=False``: nothing compiled)."""
     R, n, _ = positions.shape
     P = R * n
     if P >= 1 << INDEX_BITS:
@@ -527,8 +527,12 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     if n_systems > 1:
         pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
     check_finite(pts)
-    order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius,
-                                             _compiled_runs if compile_runs else stencil_runs)
+    in_c = native.build_active(pts)  # the sort, the runs and both passes in C
+    if in_c:
+        order, sx, sy, start, length = native.cell_runs(pts.reshape(P, 2), radius)
+    else:
+        order, sx, sy, start, length = cell_runs(
+            pts.reshape(P, 2), radius, _compiled_runs if compile_runs else stencil_runs)
     L = run_length(length)
     if L is None:
         return None
@@ -536,7 +540,6 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     tagged = order | ((types == 1).index_select(0, ring_s).to(torch.int32) << TAG_BIT)
     first = ring_s * n
     cut2, same2 = float(radius) ** 2, float(same_ring_radius) ** 2
-    in_c = native.build_active(sx)  # the same two passes in C (torchrings.native)
     if in_c:
         words, counts = native.table_count(sx, sy, tagged, first, start, length, n, cut2,
                                            same2)
