@@ -66,6 +66,6 @@ cap = st.choose_capacity(counts, None)
 shapes = st.level_shapes(cap)
 cols = [st.overflow_columns(counts, f0, Q) for f0, _, Q in shapes]
 timed("overflow_col", lambda: [st.overflow_columns(counts, f0, Q) for f0, _, Q in shapes])
-timed("fill", lambda: native.table_fill(words, start, tagged, first, n, cap[0],
-                                        [(*sh, sl) for sh, (_, sl) in zip(shapes, cols)]))
+levels = [(*sh, sl) for sh, (_, sl) in zip(shapes, cols, strict=True)]
+timed("fill", lambda: native.table_fill(words, start, tagged, first, n, cap[0], levels))
 print(f"N = {N}, P = {P}, capacity {cap}")
