@@ -376,3 +376,22 @@ def test_cell_runs_equal_the_torch_sort_and_runs(dtype):
         got = native.cell_runs(points, 2.3)
         assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
         assert got[0].dtype == torch.int32 and got[1].dtype == dtype
+
+
+@pytest.mark.parametrize("far", [3e9, float("inf")])
+def test_a_particle_far_away_is_a_clear_error_in_both_builds(far):
+    """A finite coordinate so far out that its cell index passes 2**31 wrapped to a
+    negative int32 cell id: the torch build then failed in ``bincount`` and the C one
+    wrote before its arrays (found by review). Both now raise the same clear error."""
+    from torchrings import neighbors as nb
+
+    pts = torch.rand(50, 2, generator=torch.Generator().manual_seed(0)) * 5
+    pts[7, 0] = far
+    for build in (nb.cell_runs, native.cell_runs):
+        with pytest.raises(ValueError, match="int32 cell ids"):
+            build(pts, 2.0)
+    p = ModelParams(N=20, Lambda=10.0)
+    s = tr.init_state(p, seed=1, dtype=torch.float32)
+    s.positions[3, :, 0] += 3e9
+    with pytest.raises(ValueError, match="int32 cell ids"):
+        tr.Simulation(p, s, seed=1).run(2)

@@ -854,10 +854,13 @@ def cell_runs(points: torch.Tensor, radius: float
     cell the torch code puts it in)."""
     from .neighbors import CELLS_PER_CUTOFF, cell_ids
 
+    if _lib is None:
+        raise RuntimeError("torchrings.native.cell_runs: the kernel is not loaded (load())")
     P = points.shape[0]
-    if points.dtype not in (torch.float32, torch.float64) or points.shape != (P, 2):
-        raise TypeError(f"native cell_runs: points must be (P, 2) float32 or float64, got "
-                        f"{tuple(points.shape)} {points.dtype}")
+    if (points.dtype not in (torch.float32, torch.float64) or points.shape != (P, 2)
+            or points.device.type != "cpu"):
+        raise TypeError(f"native cell_runs: points must be (P, 2) float32 or float64 on the "
+                        f"CPU, got {tuple(points.shape)} {points.dtype} on {points.device}")
     pts = points.detach().contiguous()
     cid, ncx, ncy = cell_ids(pts, radius)
     cid = cid.contiguous()

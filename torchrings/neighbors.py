@@ -100,12 +100,17 @@ def cell_ids(points: torch.Tensor, radius: float) -> tuple[torch.Tensor, int, in
     (``x + ncx y``) on an ``ncx x ncy`` grid."""
     cell = float(radius) / CELLS_PER_CUTOFF
     lo = points.min(dim=0).values
-    cxy = torch.floor((points - lo) / cell).to(torch.int32)
-    shape = cxy.max(dim=0).values.to(torch.int64) + 1
-    ncx, ncy = shape.tolist()
+    fxy = torch.floor((points - lo) / cell)
+    top = fxy.max(dim=0).values.tolist()  # checked before the int32 cast, which would wrap
+    if not (top[0] < 1 << 31 and top[1] < 1 << 31):
+        raise ValueError(f"points spread over {top[0] + 1:.3g} x {top[1] + 1:.3g} cells of "
+                         f"width {cell:g}: too many for int32 cell ids (a particle far away "
+                         "or not finite: has the system blown up?)")
+    ncx, ncy = int(top[0]) + 1, int(top[1]) + 1
     if ncx * ncy >= 1 << 31:
         raise ValueError(f"{ncx} x {ncy} cells of width {cell:g}: too many for int32 cell "
                          "ids (are the points spread over a huge area?)")
+    cxy = fxy.to(torch.int32)
     return cxy[:, 0] + ncx * cxy[:, 1], ncx, ncy
 
 
