@@ -4,6 +4,8 @@ input. Skipped where this CPU cannot run it (no AVX2, no C compiler)."""
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 
@@ -12,6 +14,8 @@ from torchrings import ModelParams, native
 from torchrings.kernels import native_constants, pair_block, step_force
 from torchrings.neighbors import take
 from torchrings.step_table import StepPairs, step_pairs
+
+obs = importlib.import_module("torchrings.observables")  # tr.observables is the function
 
 pytestmark = pytest.mark.skipif(not native.load(), reason="native pair loop unavailable")
 
@@ -277,9 +281,6 @@ def test_ring_contacts_and_clusters_equal_the_torch_search(dtype, replicas):
     """The records' ring-neighbour table and type-1 clusters in C equal the torch code's
     exactly, on random centres with pairs at the cutoff to the last bit (both dtypes,
     one replica and three placed on top of each other), and on a simulated state."""
-    import importlib
-
-    obs = importlib.import_module("torchrings.observables")
     gen = torch.Generator().manual_seed(replicas)
     R = 2000
     c = (torch.rand(R * replicas, 2, generator=gen, dtype=torch.float64) * 60).to(dtype)
@@ -313,9 +314,6 @@ def test_ring_contacts_and_clusters_equal_the_torch_search(dtype, replicas):
 def test_ring_contacts_decline_a_sparse_grid_and_the_torch_search_takes_over():
     """A ring far outside the others would need a huge grid: the C declines (None) and
     :func:`ring_neighbor_table` falls back to the torch search, with the same answer."""
-    import importlib
-
-    obs = importlib.import_module("torchrings.observables")
     c = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.5], [300.0, 300.0]], dtype=torch.float64)
     assert native.ring_contacts(c, 2.0, None, 1) is None
     table = obs.ring_neighbor_table(c, 2.0)
@@ -325,9 +323,6 @@ def test_ring_contacts_decline_a_sparse_grid_and_the_torch_search_takes_over():
 def test_ring_contacts_rows_wider_than_the_first_guess():
     """Rows longer than :data:`native.RING_CONTACTS_WIDTH` (a second C call) come out
     whole, as the torch search gives them."""
-    import importlib
-
-    obs = importlib.import_module("torchrings.observables")
     c = torch.rand(500, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 10
     with native.disabled():
         want = obs.ring_neighbor_table(c, 2.5)
@@ -339,9 +334,6 @@ def test_ring_contacts_and_components_take_what_the_torch_code_takes():
     """Replica ids beyond ``n_systems`` (the public function's default of 1), int32 tables
     and bad input: the C paths answer as the torch code does (found by review: the grid
     was sized by ``n_systems`` and read out of bounds)."""
-    import importlib
-
-    obs = importlib.import_module("torchrings.observables")
     gen = torch.Generator().manual_seed(4)
     c = torch.rand(200, 2, generator=gen, dtype=torch.float64) * 20
     system = torch.arange(200) % 2  # two replicas, n_systems left at 1
@@ -372,7 +364,8 @@ def test_cell_runs_equal_the_torch_sort_and_runs(dtype):
     pts = sim.state.positions.reshape(-1, 2)
     crowd = torch.full((50, 2), 0.25, dtype=dtype)
     for points in (pts, crowd, torch.cat([pts, crowd])):
-        want = nb.cell_runs(points, 2.3)
+        with native.disabled():
+            want = nb.cell_runs(points, 2.3)
         got = native.cell_runs(points, 2.3)
         assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
         assert got[0].dtype == torch.int32 and got[1].dtype == dtype
@@ -387,9 +380,10 @@ def test_a_particle_far_away_is_a_clear_error_in_both_builds(far):
 
     pts = torch.rand(50, 2, generator=torch.Generator().manual_seed(0)) * 5
     pts[7, 0] = far
-    for build in (nb.cell_runs, native.cell_runs):
-        with pytest.raises(ValueError, match="int32 cell ids"):
-            build(pts, 2.0)
+    with native.disabled(), pytest.raises(ValueError, match="int32 cell ids"):
+        nb.cell_runs(pts, 2.0)
+    with pytest.raises(ValueError, match="int32 cell ids"):
+        native.cell_runs(pts, 2.0)
     p = ModelParams(N=20, Lambda=10.0)
     s = tr.init_state(p, seed=1, dtype=torch.float32)
     s.positions[3, :, 0] += 3e9

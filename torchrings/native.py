@@ -507,8 +507,8 @@ void ring_components(const int64_t* table, int64_t R, int64_t W, const uint8_t* 
       if (a < b) labels[b] = a; else if (b < a) labels[a] = b;
     }
   }
-  for (int64_t i = 0; i < R; ++i) if (active[i]) labels[i] = root_of(labels, i);
-  for (int64_t i = 0; i < R; ++i) if (!active[i]) labels[i] = -1;
+  /* no active tree passes through an inactive ring: one pass writes both */
+  for (int64_t i = 0; i < R; ++i) labels[i] = active[i] ? root_of(labels, i) : -1;
 }
 """
 
@@ -727,12 +727,18 @@ def disabled() -> Iterator[None]:
         _enabled = old
 
 
+def _kernel(op: str) -> ctypes.CDLL:
+    """The loaded kernel, or a clear error naming ``op`` when it is not loaded."""
+    if _lib is None:
+        raise RuntimeError(f"torchrings.native.{op}: the kernel is not loaded (load())")
+    return _lib
+
+
 def _checked(op: str, xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
              table_name: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``xs, ys, table`` made contiguous, after checking that the kernel is loaded and
     that they are the CPU float32 planes and int32 slots the C reads."""
-    if _lib is None:
-        raise RuntimeError(f"torchrings.native.{op}: the kernel is not loaded (load())")
+    _kernel(op)
     for name, t, dtype in (("xs", xs, torch.float32), ("ys", ys, torch.float32),
                            (table_name, table, torch.int32)):
         if t.dtype != dtype or t.device.type != "cpu":
@@ -854,8 +860,7 @@ def cell_runs(points: torch.Tensor, radius: float
     cell the torch code puts it in)."""
     from .neighbors import CELLS_PER_CUTOFF, cell_ids
 
-    if _lib is None:
-        raise RuntimeError("torchrings.native.cell_runs: the kernel is not loaded (load())")
+    lib = _kernel("cell_runs")
     P = points.shape[0]
     if (points.dtype not in (torch.float32, torch.float64) or points.shape != (P, 2)
             or points.device.type != "cpu"):
@@ -871,7 +876,7 @@ def cell_runs(points: torch.Tensor, radius: float
     length = torch.empty(rows, P, dtype=torch.int32)
     starts = torch.empty(ncx * ncy, dtype=torch.int32)
     ends = torch.empty(ncx * ncy, dtype=torch.int32)
-    kernel = _lib.cell_runs_f32 if pts.dtype == torch.float32 else _lib.cell_runs_f64
+    kernel = lib.cell_runs_f32 if pts.dtype == torch.float32 else lib.cell_runs_f64
     done = kernel(pts.data_ptr(), cid.data_ptr(), P, ncx, ncy, CELLS_PER_CUTOFF,
                   torch.get_num_threads(), order.data_ptr(), sx.data_ptr(), sy.data_ptr(),
                   start.data_ptr(), length.data_ptr(), starts.data_ptr(), ends.data_ptr())
@@ -964,8 +969,7 @@ def ring_contacts(centres: torch.Tensor, cutoff: float,
     stencil. None where the grid would be too large, or for input the torch search
     handles itself (a negative cutoff or replica id): the caller then searches in
     torch."""
-    if _lib is None:
-        raise RuntimeError("torchrings.native.ring_contacts: the kernel is not loaded (load())")
+    lib = _kernel("ring_contacts")
     R = centres.shape[0]
     if (centres.dtype not in (torch.float32, torch.float64) or R == 0
             or centres.shape != (R, 2) or not cutoff >= 0):
@@ -979,7 +983,7 @@ def ring_contacts(centres: torch.Tensor, cutoff: float,
         if sys.shape != (R,) or int(sys.min()) < 0:
             return None
         B = int(sys.max()) + 1  # the grid's replicas: whatever ids the rings carry
-    kernel = _lib.ring_contacts_f32 if c.dtype == torch.float32 else _lib.ring_contacts_f64
+    kernel = lib.ring_contacts_f32 if c.dtype == torch.float32 else lib.ring_contacts_f64
     cell = cutoff * (1.0 + 1e-5) + 1e-12  # covers the rounding of the accepted pairs
     args = (cx.data_ptr(), cy.data_ptr(), None if sys is None else sys.data_ptr(), R, B,
             cutoff * cutoff, cell, GRID_CELLS_PER_RING * R + 4096)
@@ -1002,18 +1006,16 @@ def ring_components(table: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
     """:func:`torchrings.observables.connected_components` in C (union-find): for each
     active ring the smallest ring of its component under ``table``'s edges between
     active rings, -1 for the others."""
-    if _lib is None:
-        raise RuntimeError("torchrings.native.ring_components: the kernel is not loaded "
-                           "(load())")
+    lib = _kernel("ring_components")
     R, W = table.shape
     if active.shape != (R,):
         raise ValueError(f"ring_components: active must be ({R},), got {tuple(active.shape)}")
     table = table.to(torch.int64).contiguous()
-    if table.numel() and int(table.max()) > R:
-        raise IndexError(f"ring_components: a table entry {int(table.max())} is beyond the "
-                         f"sentinel {R}")
+    top = int(table.max()) if table.numel() else R
+    if top > R:
+        raise IndexError(f"ring_components: a table entry {top} is beyond the sentinel {R}")
     t = _ptr(table, torch.int64, "table", "ring_components")
     flags = active.to(torch.bool).contiguous()
     labels = torch.empty(R, dtype=torch.int64)
-    _lib.ring_components(t, R, W, flags.data_ptr(), labels.data_ptr())
+    lib.ring_components(t, R, W, flags.data_ptr(), labels.data_ptr())
     return labels

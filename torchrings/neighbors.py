@@ -22,6 +22,8 @@ from collections.abc import Callable
 
 import torch
 
+from . import native
+
 #: Points processed per chunk when building (bounds the build's memory).
 BUILD_CHUNK = 1 << 14
 #: Cells per cutoff length: 2 gives a 5 x 5 stencil of cells of half the cutoff, which
@@ -162,9 +164,12 @@ def cell_runs(points: torch.Tensor, radius: float,
     order, ``sx, sy`` the sorted coordinates and ``start, length`` (int32,
     ``(2 CELLS_PER_CUTOFF + 1, P)``, sorted order) the runs of the sorted order that hold
     the cells of each stencil row of each point (:func:`cell_sort`, then ``runs``:
-    :func:`stencil_runs` or its compiled form). Used by :func:`neighbor_pairs` and by
-    the compiled build (:mod:`torchrings.step_table`).
+    :func:`stencil_runs` or its compiled form; both in C, :func:`torchrings.native.cell_runs`,
+    where :func:`torchrings.native.build_active`: the same integers and coordinates).
+    Used by :func:`neighbor_pairs` and by the compiled build (:mod:`torchrings.step_table`).
     """
+    if native.build_active(points):  # the same sort and runs in C
+        return native.cell_runs(points, radius)
     order, sp, scid, shape, starts, ends = cell_sort(points, radius)
     start, length = runs(scid, shape, starts, ends)
     return (order.to(torch.int32), sp[:, 0].contiguous(), sp[:, 1].contiguous(),

@@ -527,15 +527,12 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     if n_systems > 1:
         pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
     check_finite(pts)
-    in_c = native.build_active(pts)  # the sort, the runs and both passes in C
-    if in_c:
-        order, sx, sy, start, length = native.cell_runs(pts.reshape(P, 2), radius)
-    else:
-        order, sx, sy, start, length = cell_runs(
-            pts.reshape(P, 2), radius, _compiled_runs if compile_runs else stencil_runs)
+    order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius,
+                                             _compiled_runs if compile_runs else stencil_runs)
     L = run_length(length)
     if L is None:
         return None
+    in_c = native.build_active(sx)  # both passes in C (torchrings.native)
     ring_s = ring_of(P, n, positions.device).index_select(0, order)
     tagged = order | ((types == 1).index_select(0, ring_s).to(torch.int32) << TAG_BIT)
     first = ring_s * n
