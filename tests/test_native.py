@@ -227,9 +227,10 @@ def test_an_edited_keep_rule_turns_the_native_table_build_off(monkeypatch):
 
 @pytest.mark.parametrize("scale", [1.0, 0.45])
 def test_vectorized_count_pass_equals_the_scalar_one(monkeypatch, scale):
-    """The float32 count pass, 8 particles a vector, gives the scalar loop's table: on a
-    dense running system (particle count not a multiple of 8: the scalar tail) and on a
-    compressed one whose runs hold more than 32 candidates (the words' upper half)."""
+    """Both vector forms of the float32 count pass (8 particles a vector; one particle's
+    run 8 candidates a vector) give the scalar loop's table: on a dense running system
+    (particle count not a multiple of 8: the scalar tail) and on a compressed one whose
+    runs hold more than 32 candidates (the words' upper half, the runs' later vectors)."""
     from dataclasses import replace
 
     from torchrings.neighbors import VerletList, cell_runs
@@ -244,19 +245,20 @@ def test_vectorized_count_pass_equals_the_scalar_one(monkeypatch, scale):
         assert run_length(cell_runs(s.positions.reshape(-1, 2), nl.radius)[4]) > 32
         _assert_count_matches_torch(s, p, nl.radius)
     tables = {}
-    for form in ("scalar", "avx2"):
+    for form in ("scalar", "avx2", "runs"):
         monkeypatch.setattr(native, "_count_form", form)
         tables[form] = compiled_step_pairs(s.positions, s.system, s.n_systems, s.types,
                                            nl.radius, p.sigma + 1.0, None,
                                            nl.placement_margin, compile_runs=False)
-    a, b = tables["scalar"], tables["avx2"]
-    assert a.capacity == b.capacity
-    assert all(torch.equal(x, y) for x, y in zip(a.tensors(), b.tensors(), strict=True))
+    a = tables["scalar"]
+    for b in (tables["avx2"], tables["runs"]):
+        assert a.capacity == b.capacity
+        assert all(torch.equal(x, y) for x, y in zip(a.tensors(), b.tensors(), strict=True))
     assert int(((a.main & 0x1FFFFFFF) < s.n_particles).sum()) > s.n_particles  # real pairs
 
 
 def _assert_count_matches_torch(s, p, radius):
-    """The C count pass (vector form) against torch's ``_count_pass`` on the inputs of
+    """The C count pass (its default form) against torch's ``_count_pass`` on the inputs of
     one build, with kept candidates past bit 32 of a word."""
     from torchrings.neighbors import cell_runs, ring_of
     from torchrings.step_table import TAG_BIT, _count_pass, run_length

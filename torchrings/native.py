@@ -16,7 +16,8 @@ float32 tensors on the CPU, a CPU with AVX2, the kernel built and checked.
 **The table build.** :func:`table_count` and :func:`table_fill` are the count and fill
 passes of :func:`torchrings.step_table.compiled_step_pairs` (the keep bits of each
 particle's stencil runs, then its neighbours in run order), one C loop over the
-particles each (the float32 count pass 8 particles a vector, with hardware gathers), in
+particles each (the float32 count pass vectorised over the candidates of each stencil
+run, which lie contiguous in the sorted order: plain loads, no gathers), in
 place of the compiled count pass, the ``K0`` row pops and the overflow fills. Integer
 results: the same table bit for bit. Used where :func:`build_active` holds (the CPU,
 float32 or float64), by the compiled step and also by the eager one, which then builds
@@ -309,6 +310,64 @@ void table_count_avx2(const float* sx, const float* sy, const int32_t* tagged,
   }
 }
 
+/* table_count_f32 one particle at a time, its candidates 8 a vector: a stencil run is
+   contiguous in the sorted order, so its coordinates and tags are plain (masked) loads,
+   not gathers, and a run of up to 8 candidates is one vector. The same words and counts,
+   bit for bit (the same float operations per candidate, no contraction). */
+void table_count_runs(const float* sx, const float* sy, const int32_t* tagged,
+                      const int32_t* first, const int32_t* start, const int32_t* length,
+                      int64_t P, int64_t n, float cut2, float same2, int64_t threads,
+                      int64_t* words, int64_t* counts) {
+  /* words: P records of 8 int64 (one cache line): the 5 words, then the 5 runs' starts
+     as int32 (table_fill_records reads one line per particle) */
+  const float inner = same2 < cut2 ? same2 : cut2;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t p = 0; p < P; ++p) {
+    int64_t* rec = words + 8 * p;
+    int32_t* rec_start = (int32_t*)(rec + 5);
+    const __m256i tag_mask = _mm256_set1_epi32(1073741823);
+    const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    const __m256i one_i = _mm256_set1_epi32(1), nm1 = _mm256_set1_epi32((int32_t)n - 1);
+    const __m256 vcut = _mm256_set1_ps(cut2), vinner = _mm256_set1_ps(inner);
+    const __m256 vneg = _mm256_set1_ps(-1.0f);
+    const int32_t i = tagged[p] & 1073741823, f = first[p];
+    const __m256 x = _mm256_set1_ps(sx[p]), y = _mm256_set1_ps(sy[p]);
+    const __m256i vi = _mm256_set1_epi32(i), vf = _mm256_set1_epi32(f);
+    const __m256i vfn = _mm256_set1_epi32(f + (int32_t)n);
+    int64_t total = 0;
+    for (int r = 0; r < 5; ++r) {
+      const int32_t s = start[r * P + p], len = length[r * P + p];
+      int64_t w = 0;
+      for (int32_t b0 = 0; b0 < len; b0 += 8) {
+        const __m256i valid = _mm256_cmpgt_epi32(_mm256_set1_epi32(len - b0), lane);
+        const __m256 cx = _mm256_maskload_ps(sx + s + b0, valid);
+        const __m256 cy = _mm256_maskload_ps(sy + s + b0, valid);
+        const __m256i j = _mm256_and_si256(
+            _mm256_maskload_epi32((const int*)(tagged + s + b0), valid), tag_mask);
+        const __m256 dx = _mm256_sub_ps(cx, x), dy = _mm256_sub_ps(cy, y);
+        const __m256 r2 = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
+        const __m256i same = _mm256_andnot_si256(_mm256_cmpgt_epi32(vf, j),
+                                                 _mm256_cmpgt_epi32(vfn, j));
+        const __m256i gap = _mm256_abs_epi32(_mm256_sub_epi32(j, vi));
+        const __m256i c = _mm256_add_epi32(_mm256_set1_epi32(s + b0), lane);
+        const __m256i excluded = _mm256_or_si256(
+            _mm256_cmpeq_epi32(c, _mm256_set1_epi32((int32_t)p)),
+            _mm256_or_si256(_mm256_cmpeq_epi32(gap, one_i), _mm256_cmpeq_epi32(gap, nm1)));
+        const __m256 limit = _mm256_blendv_ps(
+            vcut, _mm256_blendv_ps(vinner, vneg, _mm256_castsi256_ps(excluded)),
+            _mm256_castsi256_ps(same));
+        const __m256i keep = _mm256_and_si256(
+            valid, _mm256_castps_si256(_mm256_cmp_ps(r2, limit, _CMP_LE_OQ)));
+        w |= (int64_t)(uint32_t)_mm256_movemask_ps(_mm256_castsi256_ps(keep)) << b0;
+      }
+      rec[r] = w;
+      rec_start[r] = s;
+      total += __builtin_popcountll((unsigned long long)w);
+    }
+    counts[i] = total;
+  }
+}
+
 void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagged,
                 const int32_t* first, int64_t P, int64_t n, int64_t K0, int32_t* main_,
                 int64_t levels, const int64_t* level_start, const int64_t* level_K,
@@ -335,6 +394,51 @@ void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagge
     for (int r = 0; r < 5; ++r) {
       int64_t w = words[r * P + p];
       const int32_t s = start[r * P + p];
+      while (w) {
+        const int b = __builtin_ctzll((unsigned long long)w);
+        w &= w - 1;
+        const int32_t tj = tagged[s + b], j = tj & 1073741823;
+        const int32_t other = j < f || j >= f + n;
+        const int32_t code = other + (other && (tj >> 30) > 0);
+        const int32_t slot = j | (code << 29);
+        if (k < K0) {
+          main_[k * P + i] = slot;
+        } else {
+          for (int64_t l = 0; l < levels; ++l) {
+            const int64_t rank = k - level_start[l];
+            const int64_t col = level_slot[l][i];
+            if (rank >= 0 && rank < level_K[l] && col < level_Q[l]) {
+              level_table[l][rank * level_Q[l] + col] = slot;
+            }
+          }
+        }
+        ++k;
+      }
+    }
+    for (; k < K0; ++k) main_[k * P + i] = (int32_t)P; /* the sentinel */
+  }
+}
+/* table_fill from table_count_runs' records (each particle's words and run starts in
+   one cache line): the same table, bit for bit. */
+void table_fill_records(const int64_t* records, const int32_t* tagged,
+                        const int32_t* first, int64_t P, int64_t n, int64_t K0,
+                        int32_t* main_, int64_t levels, const int64_t* level_start,
+                        const int64_t* level_K, const int64_t* level_Q,
+                        int32_t* const* level_table, const int64_t* const* level_slot,
+                        int64_t threads, int32_t* inverse) {
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t p = 0; p < P; ++p) inverse[tagged[p] & 1073741823] = (int32_t)p;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t i = 0; i < P; ++i) {
+    const int64_t p = inverse[i];
+    if (i + 16 < P) __builtin_prefetch(&records[8 * (int64_t)inverse[i + 16]]);
+    const int64_t* rec = records + 8 * p;
+    const int32_t* rec_start = (const int32_t*)(rec + 5);
+    const int32_t f = (int32_t)(i - i % n); /* = first[p]: i's ring's first particle */
+    int64_t k = 0;
+    for (int r = 0; r < 5; ++r) {
+      int64_t w = rec[r];
+      const int32_t s = rec_start[r];
       while (w) {
         const int b = __builtin_ctzll((unsigned long long)w);
         w &= w - 1;
@@ -531,9 +635,15 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
 #: pair term is never silently left out of the step.
 MIRRORED = "c5a9c47558ecea63:52d0bd90a86e5172:0ed4f002c681ffc7"
 
-#: The float32 count pass: ``"avx2"`` (8 particles a vector) or ``"scalar"`` (the
-#: reference loop; tests compare the two).
-_count_form = "avx2"
+#: The float32 count pass: ``"runs"`` (one particle at a time, the candidates of each of
+#: its stencil runs 8 a vector: contiguous loads, no gathers; ``benchmarks/RESULTS.md``,
+#: issue 19, eleventh session), ``"avx2"`` (8 particles a vector, hardware gathers) or
+#: ``"scalar"`` (the reference loop); tests compare them.
+_count_form = "runs"
+
+#: int64 slots of one particle's record of the ``"runs"`` count pass (one 64-byte cache
+#: line): its 5 words, then its 5 runs' starts as int32 (the fill reads them together).
+RECORD_WORDS = 8
 
 #: Seconds allowed for the compiler (a hung compiler must not hang a run).
 COMPILE_TIMEOUT = 120
@@ -603,11 +713,14 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
     lib.step_pair_sums.argtypes = [vp] * 3 + [i64] * 3 + [vp] * 5 + [f] * 6 + [i64, vp, vp]
     lib.step_pair_sums.restype = None
     for name, real in (("table_count_f32", ctypes.c_float), ("table_count_f64", ctypes.c_double),
-                       ("table_count_avx2", ctypes.c_float)):
+                       ("table_count_avx2", ctypes.c_float),
+                       ("table_count_runs", ctypes.c_float)):
         getattr(lib, name).argtypes = [vp] * 6 + [i64] * 2 + [real] * 2 + [i64, vp, vp]
         getattr(lib, name).restype = None
     lib.table_fill.argtypes = [vp] * 4 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64, vp]
     lib.table_fill.restype = None
+    lib.table_fill_records.argtypes = [vp] * 3 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64, vp]
+    lib.table_fill_records.restype = None
     for name in ("ring_contacts_f32", "ring_contacts_f64"):
         getattr(lib, name).argtypes = [vp] * 3 + [i64] * 2 + [ctypes.c_double] * 2 + \
             [i64] * 3 + [vp]
@@ -898,16 +1011,28 @@ def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,
         raise ValueError(f"native table build: start and length must be (5, {P})")
     if P and int(length.max()) > 62:
         raise ValueError("native table build: a run longer than 62 candidates (one word)")
-    words = torch.empty(start.shape, dtype=torch.int64)
+    records = sx.dtype == torch.float32 and _count_form == "runs"
+    if records:  # one cache line per particle: its words, then its runs' starts
+        words = torch.empty((P, RECORD_WORDS), dtype=torch.int64)
+    else:
+        words = torch.empty(start.shape, dtype=torch.int64)
     counts = torch.empty(P, dtype=torch.int64)
-    kernel = {"avx2": _lib.table_count_avx2, "scalar": _lib.table_count_f32}[_count_form] \
+    kernel = {"runs": _lib.table_count_runs, "avx2": _lib.table_count_avx2,
+              "scalar": _lib.table_count_f32}[_count_form] \
         if sx.dtype == torch.float32 else _lib.table_count_f64
     i32 = torch.int32
     kernel(_ptr(sx, sx.dtype, "sx"), _ptr(sy, sx.dtype, "sy"), _ptr(tagged, i32, "tagged"),
            _ptr(first, i32, "first"), _ptr(start, i32, "start"),
            _ptr(length, i32, "length"), P, n, cut2, same2, torch.get_num_threads(),
            words.data_ptr(), counts.data_ptr())
-    return words, counts
+    return (words[:, :5].t() if records else words), counts
+
+
+def _is_records(words: torch.Tensor, P: int) -> bool:
+    """Whether ``words`` is :func:`table_count`'s ``(5, P)`` view of its records."""
+    return (words.shape == (5, P) and words.stride() == (1, RECORD_WORDS)
+            and words.storage_offset() == 0
+            and words.untyped_storage().nbytes() == P * RECORD_WORDS * 8)
 
 
 def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
@@ -931,13 +1056,20 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
 
     i64 = ctypes.c_int64
     i32 = torch.int32
-    _lib.table_fill(_ptr(words, torch.int64, "words"), _ptr(start, i32, "start"),
-                    _ptr(tagged, i32, "tagged"), _ptr(first, i32, "first"), P, n, K0,
-                    main.data_ptr(), len(levels), _array(i64, [lv[0] for lv in levels]),
-                    _array(i64, [lv[1] for lv in levels]), _array(i64, [lv[2] for lv in levels]),
-                    _array(ctypes.c_void_p, [t.data_ptr() for t in tables]),
-                    _array(ctypes.c_void_p, [s.data_ptr() for s in slots]),
-                    torch.get_num_threads(), inverse.data_ptr())
+    level_args = (main.data_ptr(), len(levels), _array(i64, [lv[0] for lv in levels]),
+                  _array(i64, [lv[1] for lv in levels]), _array(i64, [lv[2] for lv in levels]),
+                  _array(ctypes.c_void_p, [t.data_ptr() for t in tables]),
+                  _array(ctypes.c_void_p, [s.data_ptr() for s in slots]),
+                  torch.get_num_threads(), inverse.data_ptr())
+    if _is_records(words, P):  # the starts are in the records (start is not read)
+        if words.dtype != torch.int64 or words.device.type != "cpu":
+            raise TypeError("native table build: words must be CPU int64")
+        _lib.table_fill_records(words.data_ptr(), _ptr(tagged, i32, "tagged"),
+                                _ptr(first, i32, "first"), P, n, K0, *level_args)
+    else:
+        _lib.table_fill(_ptr(words, torch.int64, "words"), _ptr(start, i32, "start"),
+                        _ptr(tagged, i32, "tagged"), _ptr(first, i32, "first"), P, n, K0,
+                        *level_args)
     return main, tables
 
 
