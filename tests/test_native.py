@@ -4,6 +4,7 @@ input. Skipped where this CPU cannot run it (no AVX2, no C compiler)."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 
 import pytest
@@ -373,19 +374,29 @@ def test_cell_runs_equal_the_torch_sort_and_runs(dtype):
         assert got[0].dtype == torch.int32 and got[1].dtype == dtype
 
 
-@pytest.mark.parametrize("far", [3e9, float("inf")])
+@pytest.mark.parametrize("far", [3e9, float("inf"), float("-inf"), float("nan")])
 def test_a_particle_far_away_is_a_clear_error_in_both_builds(far):
     """A finite coordinate so far out that its cell index passes 2**31 wrapped to a
     negative int32 cell id: the torch build then failed in ``bincount`` and the C one
-    wrote before its arrays (found by review). Both now raise the same clear error."""
+    wrote before its arrays (found by review). Both now raise the same clear error, and
+    a coordinate that is not finite raises the error that says so (the build has no
+    finiteness pass of its own: the grid's extent check catches it)."""
     from torchrings import neighbors as nb
+    from torchrings.step_table import compiled_step_pairs
 
     pts = torch.rand(50, 2, generator=torch.Generator().manual_seed(0)) * 5
     pts[7, 0] = far
-    with native.disabled(), pytest.raises(ValueError, match="int32 cell ids"):
+    why = "int32 cell ids" if far == 3e9 else "not finite"
+    with native.disabled(), pytest.raises(ValueError, match=why):
         nb.cell_runs(pts, 2.0)
-    with pytest.raises(ValueError, match="int32 cell ids"):
+    with pytest.raises(ValueError, match=why):
         native.cell_runs(pts, 2.0)
+    ring = pts.reshape(5, 10, 2)
+    for off in (native.disabled(), contextlib.nullcontext()):
+        with off, pytest.raises(ValueError, match=why):
+            compiled_step_pairs(ring, torch.zeros(5, dtype=torch.int64), 1,
+                                torch.ones(5, dtype=torch.int64), 2.0, 1.5, None, 8.0,
+                                compile_runs=False)
     p = ModelParams(N=20, Lambda=10.0)
     s = tr.init_state(p, seed=1, dtype=torch.float32)
     s.positions[3, :, 0] += 3e9

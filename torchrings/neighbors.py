@@ -99,12 +99,15 @@ def check_finite(points: torch.Tensor) -> None:
 def cell_ids(points: torch.Tensor, radius: float) -> tuple[torch.Tensor, int, int]:
     """The cell of each of ``(P, 2)`` points (cells ``radius / CELLS_PER_CUTOFF`` wide,
     from the points' lower left corner): ``(cid, ncx, ncy)``, ``cid`` int32 row major
-    (``x + ncx y``) on an ``ncx x ncy`` grid."""
+    (``x + ncx y``) on an ``ncx x ncy`` grid. Points that are not finite raise
+    :func:`check_finite`'s error (they make the grid's extent NaN or inf, which the
+    extent's check catches: no pass of its own)."""
     cell = float(radius) / CELLS_PER_CUTOFF
     lo = points.min(dim=0).values
     fxy = torch.floor((points - lo) / cell)
     top = fxy.max(dim=0).values.tolist()  # checked before the int32 cast, which would wrap
     if not (top[0] < 1 << 31 and top[1] < 1 << 31):
+        check_finite(points)
         raise ValueError(f"points spread over {top[0] + 1:.3g} x {top[1] + 1:.3g} cells of "
                          f"width {cell:g}: too many for int32 cell ids (a particle far away "
                          "or not finite: has the system blown up?)")

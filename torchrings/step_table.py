@@ -57,7 +57,6 @@ from .forces import PairData
 from .neighbors import (
     CELLS_PER_CUTOFF,
     cell_runs,
-    check_finite,
     replica_offsets,
     ring_of,
     stencil_runs,
@@ -526,7 +525,7 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     pts = positions.detach()
     if n_systems > 1:
         pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
-    check_finite(pts)
+    # not finite: check_finite's error, raised by the grid's extent check (cell_ids)
     order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius,
                                              _compiled_runs if compile_runs else stencil_runs)
     L = run_length(length)
