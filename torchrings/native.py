@@ -1002,8 +1002,11 @@ def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,
                 first: torch.Tensor, start: torch.Tensor, length: torch.Tensor, n: int,
                 cut2: float, same2: float) -> tuple[torch.Tensor, torch.Tensor]:
     """``(words, counts)`` of :func:`torchrings.step_table._count_pass` (the keep bits of
-    each particle's stencil runs, ``(ROWS, P)``, here always int64, and the neighbours of
-    each particle in original order, ``(P,)`` int64), in C."""
+    each particle's stencil runs and the neighbours of each particle in original order,
+    ``(P,)`` int64), in C. ``words`` is ``(ROWS, P)`` int64, or, from the float32
+    ``"runs"`` form, ``(P, RECORD_WORDS)`` records (each particle's words, then its runs'
+    starts; :func:`plain_words` gives the ``(ROWS, P)`` view), which :func:`table_fill`
+    reads one cache line per particle."""
     P = sx.shape[0]
     if sx.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"native table build: sx must be float32 or float64, got {sx.dtype}")
@@ -1025,14 +1028,14 @@ def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,
            _ptr(first, i32, "first"), _ptr(start, i32, "start"),
            _ptr(length, i32, "length"), P, n, cut2, same2, torch.get_num_threads(),
            words.data_ptr(), counts.data_ptr())
-    return (words[:, :5].t() if records else words), counts
+    return words, counts
 
 
-def _is_records(words: torch.Tensor, P: int) -> bool:
-    """Whether ``words`` is :func:`table_count`'s ``(5, P)`` view of its records."""
-    return (words.shape == (5, P) and words.stride() == (1, RECORD_WORDS)
-            and words.storage_offset() == 0
-            and words.untyped_storage().nbytes() == P * RECORD_WORDS * 8)
+def plain_words(words: torch.Tensor, P: int) -> torch.Tensor:
+    """:func:`table_count`'s words of ``P`` particles as ``(ROWS, P)`` (a view of its
+    records, if it wrote records), for comparisons with
+    :func:`torchrings.step_table._count_pass`."""
+    return words[:, :5].t() if words.shape == (P, RECORD_WORDS) else words
 
 
 def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
@@ -1043,8 +1046,17 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
     :func:`table_count`'s words, as :func:`torchrings.step_table._main_rows` and
     :func:`~torchrings.step_table._fill_pass` fill them. ``levels``: ``(first_slot, K, Q,
     slot)`` per level, ``slot`` the ``(P,)`` int64 column of each particle (``Q`` =
-    none), as :func:`torchrings.step_table.overflow_columns` gives it."""
+    none), as :func:`torchrings.step_table.overflow_columns` gives it.
+
+    ``words`` is ``(ROWS, P)`` (then ``start`` holds the runs' starts), or
+    ``(P, RECORD_WORDS)`` records from :func:`table_count` (they hold the starts, and
+    each particle's ring start ``first`` is taken as ``i - i % n``, which is what
+    :func:`torchrings.step_table.compiled_step_pairs` passes)."""
     P = tagged.shape[0]
+    records = words.shape == (P, RECORD_WORDS)  # never (5, P): that would need P = 5 = 8
+    if not records and words.shape != (5, P):
+        raise ValueError(f"native table build: words must be (5, {P}) or "
+                         f"({P}, {RECORD_WORDS}) records, got {tuple(words.shape)}")
     main = torch.empty((K0, P), dtype=torch.int32)  # every slot written by the C
     inverse = torch.empty(P, dtype=torch.int32)
     tables = [torch.full((K, Q), P, dtype=torch.int32) for _, K, Q, _ in levels]
@@ -1061,10 +1073,8 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
                   _array(ctypes.c_void_p, [t.data_ptr() for t in tables]),
                   _array(ctypes.c_void_p, [s.data_ptr() for s in slots]),
                   torch.get_num_threads(), inverse.data_ptr())
-    if _is_records(words, P):  # the starts are in the records (start is not read)
-        if words.dtype != torch.int64 or words.device.type != "cpu":
-            raise TypeError("native table build: words must be CPU int64")
-        _lib.table_fill_records(words.data_ptr(), _ptr(tagged, i32, "tagged"),
+    if records:  # the starts are in the records (start is not read)
+        _lib.table_fill_records(_ptr(words, torch.int64, "words"), _ptr(tagged, i32, "tagged"),
                                 _ptr(first, i32, "first"), P, n, K0, *level_args)
     else:
         _lib.table_fill(_ptr(words, torch.int64, "words"), _ptr(start, i32, "start"),
