@@ -233,6 +233,28 @@ void table_count_##SUFFIX(const REAL* sx, const REAL* sy, const int32_t* tagged,
 TABLE_KERNELS(f32, float)
 TABLE_KERNELS(f64, double)
 
+/* The keep rule of count_one_f32 for 8 candidates at once (both vector count passes):
+   candidate c (sorted position) with index j, squared distance r2, of the particle at
+   sorted position p with index i whose ring's particles are f .. fn - 1; valid: lanes in
+   the run. A candidate of the same ring is kept within inner (sigma + skin), unless it is
+   the particle itself or a bonded neighbour (|j - i| = 1 or n - 1); one of another ring
+   within cut2. */
+static inline __m256i keep_lanes(__m256 r2, __m256i j, __m256i c, __m256i p, __m256i i,
+                                 __m256i f, __m256i fn, __m256i valid, __m256i nm1,
+                                 __m256 cut2, __m256 inner) {
+  const __m256i same = _mm256_andnot_si256(_mm256_cmpgt_epi32(f, j),
+                                           _mm256_cmpgt_epi32(fn, j));
+  const __m256i gap = _mm256_abs_epi32(_mm256_sub_epi32(j, i));
+  const __m256i excluded = _mm256_or_si256(
+      _mm256_cmpeq_epi32(c, p),
+      _mm256_or_si256(_mm256_cmpeq_epi32(gap, _mm256_set1_epi32(1)),
+                      _mm256_cmpeq_epi32(gap, nm1)));
+  const __m256 limit = _mm256_blendv_ps(
+      cut2, _mm256_blendv_ps(inner, _mm256_set1_ps(-1.0f), _mm256_castsi256_ps(excluded)),
+      _mm256_castsi256_ps(same));
+  return _mm256_and_si256(valid, _mm256_castps_si256(_mm256_cmp_ps(r2, limit, _CMP_LE_OQ)));
+}
+
 /* table_count_f32 with 8 sorted particles per AVX2 vector (hardware gathers of the
    candidates' coordinates and tags); the same words and counts, bit for bit. */
 void table_count_avx2(const float* sx, const float* sy, const int32_t* tagged,
@@ -245,10 +267,9 @@ void table_count_avx2(const float* sx, const float* sy, const int32_t* tagged,
   for (int64_t v = 0; v < nvec; ++v) {
     const int64_t p0 = 8 * v;
     const __m256i tag_mask = _mm256_set1_epi32(1073741823);
-    const __m256i one_i = _mm256_set1_epi32(1), nm1 = _mm256_set1_epi32((int32_t)n - 1);
+    const __m256i nm1 = _mm256_set1_epi32((int32_t)n - 1);
     const __m256i vn = _mm256_set1_epi32((int32_t)n);
     const __m256 vcut = _mm256_set1_ps(cut2), vinner = _mm256_set1_ps(inner);
-    const __m256 vneg = _mm256_set1_ps(-1.0f);
     const __m256i pv = _mm256_add_epi32(_mm256_set1_epi32((int32_t)p0),
                                         _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
     const __m256 x = _mm256_loadu_ps(sx + p0), y = _mm256_loadu_ps(sy + p0);
@@ -273,17 +294,7 @@ void table_count_avx2(const float* sx, const float* sy, const int32_t* tagged,
         const __m256 dy = _mm256_sub_ps(_mm256_i32gather_ps(sy, c, 4), y);
         const __m256 r2 = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
         const __m256i j = _mm256_and_si256(_mm256_i32gather_epi32(tagged, c, 4), tag_mask);
-        const __m256i same = _mm256_andnot_si256(_mm256_cmpgt_epi32(f, j),
-                                                 _mm256_cmpgt_epi32(fn, j));
-        const __m256i gap = _mm256_abs_epi32(_mm256_sub_epi32(j, i));
-        const __m256i excluded = _mm256_or_si256(
-            _mm256_cmpeq_epi32(c, pv),
-            _mm256_or_si256(_mm256_cmpeq_epi32(gap, one_i), _mm256_cmpeq_epi32(gap, nm1)));
-        const __m256 limit = _mm256_blendv_ps(
-            vcut, _mm256_blendv_ps(vinner, vneg, _mm256_castsi256_ps(excluded)),
-            _mm256_castsi256_ps(same));
-        const __m256i keep = _mm256_and_si256(
-            valid, _mm256_castps_si256(_mm256_cmp_ps(r2, limit, _CMP_LE_OQ)));
+        const __m256i keep = keep_lanes(r2, j, c, pv, i, f, fn, valid, nm1, vcut, vinner);
         const __m256i bit = _mm256_set1_epi32((int32_t)(1u << (b & 31)));
         if (b < 32) {
           lo = _mm256_or_si256(lo, _mm256_and_si256(keep, bit));
@@ -327,13 +338,13 @@ void table_count_runs(const float* sx, const float* sy, const int32_t* tagged,
     int32_t* rec_start = (int32_t*)(rec + 5);
     const __m256i tag_mask = _mm256_set1_epi32(1073741823);
     const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    const __m256i one_i = _mm256_set1_epi32(1), nm1 = _mm256_set1_epi32((int32_t)n - 1);
+    const __m256i nm1 = _mm256_set1_epi32((int32_t)n - 1);
     const __m256 vcut = _mm256_set1_ps(cut2), vinner = _mm256_set1_ps(inner);
-    const __m256 vneg = _mm256_set1_ps(-1.0f);
     const int32_t i = tagged[p] & 1073741823, f = first[p];
     const __m256 x = _mm256_set1_ps(sx[p]), y = _mm256_set1_ps(sy[p]);
     const __m256i vi = _mm256_set1_epi32(i), vf = _mm256_set1_epi32(f);
     const __m256i vfn = _mm256_set1_epi32(f + (int32_t)n);
+    const __m256i vp = _mm256_set1_epi32((int32_t)p);
     int64_t total = 0;
     for (int r = 0; r < 5; ++r) {
       const int32_t s = start[r * P + p], len = length[r * P + p];
@@ -346,18 +357,8 @@ void table_count_runs(const float* sx, const float* sy, const int32_t* tagged,
             _mm256_maskload_epi32((const int*)(tagged + s + b0), valid), tag_mask);
         const __m256 dx = _mm256_sub_ps(cx, x), dy = _mm256_sub_ps(cy, y);
         const __m256 r2 = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
-        const __m256i same = _mm256_andnot_si256(_mm256_cmpgt_epi32(vf, j),
-                                                 _mm256_cmpgt_epi32(vfn, j));
-        const __m256i gap = _mm256_abs_epi32(_mm256_sub_epi32(j, vi));
         const __m256i c = _mm256_add_epi32(_mm256_set1_epi32(s + b0), lane);
-        const __m256i excluded = _mm256_or_si256(
-            _mm256_cmpeq_epi32(c, _mm256_set1_epi32((int32_t)p)),
-            _mm256_or_si256(_mm256_cmpeq_epi32(gap, one_i), _mm256_cmpeq_epi32(gap, nm1)));
-        const __m256 limit = _mm256_blendv_ps(
-            vcut, _mm256_blendv_ps(vinner, vneg, _mm256_castsi256_ps(excluded)),
-            _mm256_castsi256_ps(same));
-        const __m256i keep = _mm256_and_si256(
-            valid, _mm256_castps_si256(_mm256_cmp_ps(r2, limit, _CMP_LE_OQ)));
+        const __m256i keep = keep_lanes(r2, j, c, vp, vi, vf, vfn, valid, nm1, vcut, vinner);
         w |= (int64_t)(uint32_t)_mm256_movemask_ps(_mm256_castsi256_ps(keep)) << b0;
       }
       rec[r] = w;
@@ -366,6 +367,44 @@ void table_count_runs(const float* sx, const float* sy, const int32_t* tagged,
     }
     counts[i] = total;
   }
+}
+
+/* Particle i's kept candidates in run order (its 5 runs: words w5[r * ws], starts
+   s5[r * ss]), written into column i of the main table and of the overflow levels; the
+   sentinel P fills its main slots beyond its count. f: the first particle of i's ring. */
+static inline void fill_particle(const int64_t* w5, int64_t ws, const int32_t* s5,
+                                 int64_t ss, const int32_t* tagged, int32_t f, int64_t n,
+                                 int64_t i, int64_t P, int64_t K0, int32_t* main_,
+                                 int64_t levels, const int64_t* level_start,
+                                 const int64_t* level_K, const int64_t* level_Q,
+                                 int32_t* const* level_table,
+                                 const int64_t* const* level_slot) {
+  int64_t k = 0;
+  for (int r = 0; r < 5; ++r) {
+    int64_t w = w5[r * ws];
+    const int32_t s = s5[r * ss];
+    while (w) {
+      const int b = __builtin_ctzll((unsigned long long)w);
+      w &= w - 1;
+      const int32_t tj = tagged[s + b], j = tj & 1073741823;
+      const int32_t other = j < f || j >= f + n;
+      const int32_t code = other + (other && (tj >> 30) > 0);
+      const int32_t slot = j | (code << 29);
+      if (k < K0) {
+        main_[k * P + i] = slot;
+      } else {
+        for (int64_t l = 0; l < levels; ++l) {
+          const int64_t rank = k - level_start[l];
+          const int64_t col = level_slot[l][i];
+          if (rank >= 0 && rank < level_K[l] && col < level_Q[l]) {
+            level_table[l][rank * level_Q[l] + col] = slot;
+          }
+        }
+      }
+      ++k;
+    }
+  }
+  for (; k < K0; ++k) main_[k * P + i] = (int32_t)P; /* the sentinel */
 }
 
 void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagged,
@@ -389,37 +428,13 @@ void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagge
         __builtin_prefetch(&start[r * P + pf]);
       }
     }
-    const int32_t f = first[p];
-    int64_t k = 0;
-    for (int r = 0; r < 5; ++r) {
-      int64_t w = words[r * P + p];
-      const int32_t s = start[r * P + p];
-      while (w) {
-        const int b = __builtin_ctzll((unsigned long long)w);
-        w &= w - 1;
-        const int32_t tj = tagged[s + b], j = tj & 1073741823;
-        const int32_t other = j < f || j >= f + n;
-        const int32_t code = other + (other && (tj >> 30) > 0);
-        const int32_t slot = j | (code << 29);
-        if (k < K0) {
-          main_[k * P + i] = slot;
-        } else {
-          for (int64_t l = 0; l < levels; ++l) {
-            const int64_t rank = k - level_start[l];
-            const int64_t col = level_slot[l][i];
-            if (rank >= 0 && rank < level_K[l] && col < level_Q[l]) {
-              level_table[l][rank * level_Q[l] + col] = slot;
-            }
-          }
-        }
-        ++k;
-      }
-    }
-    for (; k < K0; ++k) main_[k * P + i] = (int32_t)P; /* the sentinel */
+    fill_particle(words + p, P, start + p, P, tagged, first[p], n, i, P, K0, main_, levels,
+                  level_start, level_K, level_Q, level_table, level_slot);
   }
 }
+
 /* table_fill from table_count_runs' records (each particle's words and run starts in
-   one cache line): the same table, bit for bit. */
+   one cache line, read together): the same table, bit for bit. */
 void table_fill_records(const int64_t* records, const int32_t* tagged,
                         const int32_t* first, int64_t P, int64_t n, int64_t K0,
                         int32_t* main_, int64_t levels, const int64_t* level_start,
@@ -433,34 +448,10 @@ void table_fill_records(const int64_t* records, const int32_t* tagged,
     const int64_t p = inverse[i];
     if (i + 16 < P) __builtin_prefetch(&records[8 * (int64_t)inverse[i + 16]]);
     const int64_t* rec = records + 8 * p;
-    const int32_t* rec_start = (const int32_t*)(rec + 5);
-    const int32_t f = (int32_t)(i - i % n); /* = first[p]: i's ring's first particle */
-    int64_t k = 0;
-    for (int r = 0; r < 5; ++r) {
-      int64_t w = rec[r];
-      const int32_t s = rec_start[r];
-      while (w) {
-        const int b = __builtin_ctzll((unsigned long long)w);
-        w &= w - 1;
-        const int32_t tj = tagged[s + b], j = tj & 1073741823;
-        const int32_t other = j < f || j >= f + n;
-        const int32_t code = other + (other && (tj >> 30) > 0);
-        const int32_t slot = j | (code << 29);
-        if (k < K0) {
-          main_[k * P + i] = slot;
-        } else {
-          for (int64_t l = 0; l < levels; ++l) {
-            const int64_t rank = k - level_start[l];
-            const int64_t col = level_slot[l][i];
-            if (rank >= 0 && rank < level_K[l] && col < level_Q[l]) {
-              level_table[l][rank * level_Q[l] + col] = slot;
-            }
-          }
-        }
-        ++k;
-      }
-    }
-    for (; k < K0; ++k) main_[k * P + i] = (int32_t)P; /* the sentinel */
+    /* first[p] is i's ring's first particle, i - i % n (not read: one line less) */
+    fill_particle(rec, 1, (const int32_t*)(rec + 5), 1, tagged, (int32_t)(i - i % n), n, i,
+                  P, K0, main_, levels, level_start, level_K, level_Q, level_table,
+                  level_slot);
   }
 }
 /* ---- the table build's cell sort and stencil runs (neighbors.cell_runs) ---- */
