@@ -57,6 +57,10 @@ def steady_points(runs: Path, t_min: float | None, t_max: float | None = None,
         keep = t <= t_max if t_max is not None else np.ones(t.shape, dtype=bool)
         t = t[keep]
         t0 = t_min if t_min is not None else 0.5 * t[-1]
+        if not t.size or t[-1] < t0:  # a young campaign run: nothing in the window yet
+            print(f"skipping {job.path.name}: at t = {t[-1] if t.size else 0:g}, not yet in "
+                  f"the window (from t = {t0:g})")
+            continue
         for b, lam in enumerate(lams):
             row = {"Pe": float(cfg["Pe"]), "Lambda": float(lam), "init": cfg["init"],
                    "seed": seeds[b], "t_final": float(t[-1])}

@@ -115,7 +115,8 @@ def _fake_fig4_job(root: Path, name: str, N: int, f: float, replicas: int, t_end
         noise = np.exp(0.01 * rng.standard_normal((2, replicas)))
         w.add_observables(100 * k, float(k), {"gamma": 0.7 * t ** exponent * noise[0],
                                               "M": 3.0 * t ** (-2 * exponent) * noise[1],
-                                              "c_in": np.full(replicas, 0.1)})
+                                              "c_in": np.full(replicas, 0.1),
+                                              "c_out": np.full(replicas, 0.2)})
         if k % 500 == 0:
             w.add_frame(100 * k, float(k), st.positions.numpy())
         if k % 1000 == 0 and k:
@@ -190,6 +191,21 @@ def test_fig4_run_short_of_the_fit_window_says_so(tmp_path: Path) -> None:
     old = fits["+experiment=fig4,N=100,replicas=2"]
     assert float(young["t_final"]) == 60.0 and young["gamma_exponent"] == "nan"
     assert float(old["gamma_exponent"]) == pytest.approx(-0.25, abs=0.01)
+
+
+def test_fig3_skips_a_run_short_of_the_window(tmp_path: Path, capsys) -> None:
+    """A Fig. 3 job that has not reached ``--t-min`` yet (a young campaign run) is left
+    out with a line that says how far it got, instead of giving NaN steady states (which
+    the monotonicity check then called "monotonically decreasing")."""
+    fig3 = _load_script("fig3")
+    runs = tmp_path / "runs"
+    _fake_fig4_job(runs, "+experiment=fig3,Pe=0.4", 100, 0.3, 2, 1000, -0.25)
+    _fake_fig4_job(runs, "+experiment=fig3,Pe=0.8", 100, 0.3, 2, 60, -0.25)
+    rows = fig3.steady_points(runs, t_min=100.0)
+    assert len(rows) == 2 and all(r["t_final"] == 1000.0 for r in rows)
+    assert all(r["gamma"] == pytest.approx(0.7 * 550 ** -0.25, rel=0.1) for r in rows)
+    assert ("skipping +experiment=fig3,Pe=0.8: at t = 60, not yet in the window "
+            "(from t = 100)") in capsys.readouterr().out
 
 
 def test_fig4_curves_split_replicas_by_pe() -> None:
