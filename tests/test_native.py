@@ -262,7 +262,13 @@ def _assert_count_matches_torch(s, p, radius):
     """The C count pass (its default form) against torch's ``_count_pass`` on the inputs of
     one build, with kept candidates past bit 32 of a word."""
     from torchrings.neighbors import cell_runs, ring_of
-    from torchrings.step_table import TAG_BIT, _count_pass, run_length
+    from torchrings.step_table import (
+        TAG_BIT,
+        _count_pass,
+        level_shapes,
+        overflow_columns,
+        run_length,
+    )
 
     P, n = s.n_particles, p.n
     order, sx, sy, start, length = cell_runs(s.positions.reshape(P, 2), radius)
@@ -270,20 +276,19 @@ def _assert_count_matches_torch(s, p, radius):
     tagged = order | ((s.types == 1).index_select(0, ring_s).to(torch.int32) << TAG_BIT)
     first = ring_s * n
     cut2, same2 = radius ** 2, (p.sigma + 1.0) ** 2
-    words, counts = native.table_count(sx, sy, tagged, first, start, length, n, cut2, same2)
+    records, counts = native.table_count(sx, sy, tagged, first, start, length, n, cut2,
+                                         same2)
     want_words, want_counts = _count_pass(sx, sy, tagged, first, start, length, n, cut2,
                                           same2, run_length(length))
-    assert words.shape == (P, native.RECORD_WORDS)  # the "runs" form's records
-    words = native.plain_words(words, P)
+    assert records.shape == (P, native.RECORD_WORDS)  # the "runs" form's records
+    words = native.plain_words(records, P)
     assert bool(((words >> 32) != 0).any())  # the upper half of the words is used
     assert torch.equal(words, want_words.to(torch.int64)) and torch.equal(counts, want_counts)
     # the fill reads the records as it reads the plain words and their starts
     K0 = int(counts.max()) - 2
-    from torchrings.step_table import level_shapes, overflow_columns
     cap = (K0, 2, max(16, int((counts > K0).sum())))
     levels = [(*sh, overflow_columns(counts, sh[0], sh[2])[1]) for sh in level_shapes(cap)]
-    rec = native.table_fill(native.table_count(sx, sy, tagged, first, start, length, n, cut2,
-                                               same2)[0], start, tagged, first, n, K0, levels)
+    rec = native.table_fill(records, start, tagged, first, n, K0, levels)
     plain = native.table_fill(words.contiguous(), start, tagged, first, n, K0, levels)
     assert torch.equal(rec[0], plain[0]) and torch.equal(rec[1][0], plain[1][0])
     with pytest.raises(ValueError, match="words must be"):

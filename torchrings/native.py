@@ -436,7 +436,7 @@ void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagge
 /* table_fill from table_count_runs' records (each particle's words and run starts in
    one cache line, read together): the same table, bit for bit. */
 void table_fill_records(const int64_t* records, const int32_t* tagged,
-                        const int32_t* first, int64_t P, int64_t n, int64_t K0,
+                        int64_t P, int64_t n, int64_t K0,
                         int32_t* main_, int64_t levels, const int64_t* level_start,
                         const int64_t* level_K, const int64_t* level_Q,
                         int32_t* const* level_table, const int64_t* const* level_slot,
@@ -710,7 +710,7 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
         getattr(lib, name).restype = None
     lib.table_fill.argtypes = [vp] * 4 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64, vp]
     lib.table_fill.restype = None
-    lib.table_fill_records.argtypes = [vp] * 3 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64, vp]
+    lib.table_fill_records.argtypes = [vp] * 2 + [i64] * 3 + [vp, i64] + [vp] * 5 + [i64, vp]
     lib.table_fill_records.restype = None
     for name in ("ring_contacts_f32", "ring_contacts_f64"):
         getattr(lib, name).argtypes = [vp] * 3 + [i64] * 2 + [ctypes.c_double] * 2 + \
@@ -1041,8 +1041,8 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
 
     ``words`` is ``(ROWS, P)`` (then ``start`` holds the runs' starts), or
     ``(P, RECORD_WORDS)`` records from :func:`table_count` (they hold the starts, and
-    each particle's ring start ``first`` is taken as ``i - i % n``, which is what
-    :func:`torchrings.step_table.compiled_step_pairs` passes)."""
+    each particle's ring start is taken as ``i - i % n``, which is the ``first`` that
+    :func:`torchrings.step_table.compiled_step_pairs` passes; ``first`` is not read)."""
     P = tagged.shape[0]
     records = words.shape == (P, RECORD_WORDS)  # never (5, P): that would need P = 5 = 8
     if not records and words.shape != (5, P):
@@ -1066,7 +1066,7 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
                   torch.get_num_threads(), inverse.data_ptr())
     if records:  # the starts are in the records (start is not read)
         _lib.table_fill_records(_ptr(words, torch.int64, "words"), _ptr(tagged, i32, "tagged"),
-                                _ptr(first, i32, "first"), P, n, K0, *level_args)
+                                P, n, K0, *level_args)
     else:
         _lib.table_fill(_ptr(words, torch.int64, "words"), _ptr(start, i32, "start"),
                         _ptr(tagged, i32, "tagged"), _ptr(first, i32, "first"), P, n, K0,
