@@ -295,6 +295,78 @@ def _assert_count_matches_torch(s, p, radius):
         native.table_fill(words[:, 1:], start, tagged, first, n, K0, levels)
 
 
+def test_a_kept_buffer_is_reused_only_when_nothing_else_holds_it(monkeypatch):
+    """``native._buffer`` hands out a kept buffer again only once no tensor, view or
+    autograd record holds it; below ``POOL_MIN_BYTES`` every call is a fresh tensor."""
+    monkeypatch.setattr(native, "POOL_MIN_BYTES", 64)
+    native.release_buffers()
+    a = native._buffer((100,), torch.int32)
+    b = native._buffer((100,), torch.int32)
+    assert a.data_ptr() != b.data_ptr()  # a is still held
+    pa = a.data_ptr()
+    del a
+    c = native._buffer((100,), torch.int32)
+    assert c.data_ptr() == pa  # released: reused
+    view = c[3:]
+    del c
+    assert native._buffer((100,), torch.int32).data_ptr() != pa  # a view holds it
+    del view
+    d = native._buffer((100,), torch.int32)
+    assert d.data_ptr() == pa
+    x = torch.ones(100, requires_grad=True)
+    y = (x * d).sum()  # autograd saves d
+    del d
+    assert native._buffer((100,), torch.int32).data_ptr() != pa
+    del y
+    assert native._buffer((100,), torch.int32).data_ptr() == pa
+    assert native._buffer((100,), torch.int64).dtype == torch.int64  # no reuse across dtypes
+    assert native._buffer((50, 2), torch.int32).shape == (50, 2)  # nor across shapes
+    n_kept = len(native._pool.kept)
+    native._buffer((4,), torch.int32)  # 16 bytes, below POOL_MIN_BYTES: not kept
+    assert len(native._pool.kept) == n_kept
+    native.release_buffers()
+    assert native._pool.kept == []
+
+
+def test_builds_on_kept_buffers_equal_fresh_builds(monkeypatch):
+    """With every build buffer kept and reused (``POOL_MIN_BYTES = 0``), successive builds
+    of different states give the tables of builds on fresh buffers, bit for bit (the C
+    writes every slot it returns), and a table still held is never written over."""
+    from dataclasses import replace
+
+    from torchrings.neighbors import VerletList
+    from torchrings.step_table import compiled_step_pairs
+
+    sim = _dense(N=105)
+    p = sim.params
+    nl = VerletList(cutoff=p.cutoff, skin=1.0, ring_size=p.n)
+    states = [replace(sim.state, positions=sim.state.positions * f) for f in (1.0, 0.9, 1.0)]
+
+    def build(s):
+        return compiled_step_pairs(s.positions, s.system, s.n_systems, s.types, nl.radius,
+                                   p.sigma + 1.0, None, nl.placement_margin,
+                                   compile_runs=False)
+
+    native.release_buffers()
+    fresh = [build(s) for s in states]  # below POOL_MIN_BYTES: fresh tensors
+    monkeypatch.setattr(native, "POOL_MIN_BYTES", 0)
+    held = build(states[0])
+    copy = [t.clone() for t in held.tensors()]
+    kept = []
+    for _ in range(2):
+        for s, want in zip(states, fresh, strict=True):
+            got = build(s)
+            assert got.capacity == want.capacity
+            assert all(torch.equal(x, y) for x, y in zip(got.tensors(), want.tensors(),
+                                                        strict=True))
+            kept.append(got.main.data_ptr())
+            del got
+    assert all(torch.equal(x, y) for x, y in zip(held.tensors(), copy, strict=True))
+    assert held.main.data_ptr() not in kept
+    assert len(set(kept)) < len(kept)  # the released tables' buffers were reused
+    native.release_buffers()
+
+
 # ---------------------------------------------------------------------- the records
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("replicas", [1, 3])

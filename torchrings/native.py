@@ -52,7 +52,9 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
+import threading
 import tokenize
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -369,6 +371,20 @@ void table_count_runs(const float* sx, const float* sy, const int32_t* tagged,
   }
 }
 
+/* Slot k (>= K0) of particle i into the overflow level that holds it, if any. */
+static inline void put_overflow(int32_t slot, int64_t k, int64_t i, int64_t levels,
+                                const int64_t* level_start, const int64_t* level_K,
+                                const int64_t* level_Q, int32_t* const* level_table,
+                                const int64_t* const* level_slot) {
+  for (int64_t l = 0; l < levels; ++l) {
+    const int64_t rank = k - level_start[l];
+    const int64_t col = level_slot[l][i];
+    if (rank >= 0 && rank < level_K[l] && col < level_Q[l]) {
+      level_table[l][rank * level_Q[l] + col] = slot;
+    }
+  }
+}
+
 /* Particle i's kept candidates in run order (its 5 runs: words w5[r * ws], starts
    s5[r * ss]), written into column i of the main table and of the overflow levels; the
    sentinel P fills its main slots beyond its count. f: the first particle of i's ring. */
@@ -393,13 +409,8 @@ static inline void fill_particle(const int64_t* w5, int64_t ws, const int32_t* s
       if (k < K0) {
         main_[k * P + i] = slot;
       } else {
-        for (int64_t l = 0; l < levels; ++l) {
-          const int64_t rank = k - level_start[l];
-          const int64_t col = level_slot[l][i];
-          if (rank >= 0 && rank < level_K[l] && col < level_Q[l]) {
-            level_table[l][rank * level_Q[l] + col] = slot;
-          }
-        }
+        put_overflow(slot, k, i, levels, level_start, level_K, level_Q, level_table,
+                     level_slot);
       }
       ++k;
     }
@@ -433,8 +444,24 @@ void table_fill(const int64_t* words, const int32_t* start, const int32_t* tagge
   }
 }
 
+/* compress_lut[m]: the lanes of the set bits of the 8-bit mask m, ascending, then 0s
+   (the permutation that packs a vector's kept lanes to its front, in lane order) */
+static int32_t compress_lut[256][8];
+__attribute__((constructor)) static void init_compress_lut(void) {
+  for (int m = 0; m < 256; ++m) {
+    int k = 0;
+    for (int b = 0; b < 8; ++b) {
+      if ((m >> b) & 1) compress_lut[m][k++] = b;
+    }
+    for (; k < 8; ++k) compress_lut[m][k] = 0;
+  }
+}
+
 /* table_fill from table_count_runs' records (each particle's words and run starts in
-   one cache line, read together): the same table, bit for bit. */
+   one cache line, read together): the same table, bit for bit. Each run's kept
+   candidates, 8 at a time, are made slots in a vector (fill_particle's slot rule) and
+   packed to the front of a row buffer in bit order (compress_lut), so no branch is
+   taken per neighbour; the buffer is then written as fill_particle writes its slots. */
 void table_fill_records(const int64_t* records, const int32_t* tagged,
                         int64_t P, int64_t n, int64_t K0,
                         int32_t* main_, int64_t levels, const int64_t* level_start,
@@ -448,10 +475,44 @@ void table_fill_records(const int64_t* records, const int32_t* tagged,
     const int64_t p = inverse[i];
     if (i + 16 < P) __builtin_prefetch(&records[8 * (int64_t)inverse[i + 16]]);
     const int64_t* rec = records + 8 * p;
-    /* first[p] is i's ring's first particle, i - i % n (not read: one line less) */
-    fill_particle(rec, 1, (const int32_t*)(rec + 5), 1, tagged, (int32_t)(i - i % n), n, i,
-                  P, K0, main_, levels, level_start, level_K, level_Q, level_table,
-                  level_slot);
+    const int32_t* rec_start = (const int32_t*)(rec + 5);
+    /* i's ring's first particle is i - i % n (first[p], not read: one line less) */
+    const int32_t f = (int32_t)(i - i % n);
+    const __m256i vf = _mm256_set1_epi32(f), vfn = _mm256_set1_epi32(f + (int32_t)n);
+    const __m256i tag_mask = _mm256_set1_epi32(1073741823), izero = _mm256_setzero_si256();
+    const __m256i ione = _mm256_set1_epi32(1);
+    const __m256i bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    int32_t buf[5 * 64 + 8];
+    int64_t k = 0;
+    for (int r = 0; r < 5; ++r) {
+      uint64_t w = (uint64_t)rec[r];
+      const int32_t* run = tagged + rec_start[r];
+      for (; w; w >>= 8, run += 8) {
+        const int m = (int)(w & 255u);
+        const __m256i keep = _mm256_cmpeq_epi32(
+            _mm256_and_si256(_mm256_set1_epi32(m), bits), bits);
+        const __m256i tj = _mm256_maskload_epi32((const int*)run, keep);
+        const __m256i j = _mm256_and_si256(tj, tag_mask);
+        /* other = j < f || j >= f + n; code = other + (other && tj >> 30 > 0) */
+        const __m256i other = _mm256_or_si256(_mm256_cmpgt_epi32(vf, j),
+                                              _mm256_andnot_si256(_mm256_cmpgt_epi32(vfn, j),
+                                                                  _mm256_set1_epi32(-1)));
+        const __m256i type1 = _mm256_cmpgt_epi32(_mm256_srai_epi32(tj, 30), izero);
+        const __m256i code = _mm256_and_si256(
+            other, _mm256_add_epi32(ione, _mm256_and_si256(type1, ione)));
+        const __m256i slot = _mm256_or_si256(j, _mm256_slli_epi32(code, 29));
+        const __m256i perm = _mm256_loadu_si256((const __m256i*)compress_lut[m]);
+        _mm256_storeu_si256((__m256i*)(buf + k), _mm256_permutevar8x32_epi32(slot, perm));
+        k += __builtin_popcount((unsigned)m);
+      }
+    }
+    const int64_t kept = k < K0 ? k : K0;
+    for (int64_t m = 0; m < kept; ++m) main_[m * P + i] = buf[m];
+    for (int64_t m = kept; m < K0; ++m) main_[m * P + i] = (int32_t)P; /* the sentinel */
+    for (int64_t m = K0; m < k; ++m) {
+      put_overflow(buf[m], m, i, levels, level_start, level_K, level_Q, level_table,
+                   level_slot);
+    }
   }
 }
 /* ---- the table build's cell sort and stencil runs (neighbors.cell_runs) ---- */
@@ -955,6 +1016,52 @@ def _ptr(t: torch.Tensor, dtype: torch.dtype, name: str, op: str = "native table
     return t.data_ptr()
 
 
+#: Buffers of at least this many bytes are kept for reuse by :func:`_buffer`.
+POOL_MIN_BYTES = 1 << 22
+#: Buffers kept per thread (a build takes about 10; older ones are dropped).
+POOL_SIZE = 12
+
+_pool = threading.local()
+
+
+def _refs_at(kept: list[torch.Tensor], k: int) -> tuple[int, int, int]:
+    """The holders of ``kept[k]``: Python references, TensorImpl and storage uses."""
+    t = kept[k]
+    return (sys.getrefcount(t), t._use_count(),
+            torch._C._storage_Use_Count(t.untyped_storage()._cdata))
+
+
+#: What :func:`_refs_at` counts for a buffer that only the pool holds.
+_UNHELD = _refs_at([torch.empty(1)], 0)
+
+
+def _buffer(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """``torch.empty(shape, dtype=dtype)``, but a large one is a kept buffer of that
+    shape that nothing else holds any more (no Python reference, view, autograd record
+    or compiled graph), where there is one. At 10^6 particles a fresh table's pages
+    cost more to fault in than the C pass costs to fill them (``benchmarks/RESULTS.md``,
+    issue 19, twelfth session); the build's temporaries and the tables of the last two
+    builds are reused instead."""
+    size = torch.Size(shape)
+    if size.numel() * dtype.itemsize < POOL_MIN_BYTES:
+        return torch.empty(size, dtype=dtype)
+    kept: list[torch.Tensor] | None = getattr(_pool, "kept", None)
+    if kept is None:
+        kept = _pool.kept = []
+    for k in range(len(kept)):
+        if kept[k].shape == size and kept[k].dtype == dtype and _refs_at(kept, k) == _UNHELD:
+            kept.append(kept.pop(k))  # the most recently used last
+            return kept[-1]
+    kept.append(torch.empty(size, dtype=dtype))
+    del kept[:-POOL_SIZE]
+    return kept[-1]
+
+
+def release_buffers() -> None:
+    """Drop this thread's kept buffers (:func:`_buffer`)."""
+    _pool.kept = []
+
+
 def cell_runs(points: torch.Tensor, radius: float
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`torchrings.neighbors.cell_runs` of ``(P, 2)`` float32 or float64 CPU points,
@@ -974,10 +1081,10 @@ def cell_runs(points: torch.Tensor, radius: float
     cid, ncx, ncy = cell_ids(pts, radius)
     cid = cid.contiguous()
     rows = 2 * CELLS_PER_CUTOFF + 1
-    order = torch.empty(P, dtype=torch.int32)
-    sx, sy = torch.empty(P, dtype=pts.dtype), torch.empty(P, dtype=pts.dtype)
-    start = torch.empty(rows, P, dtype=torch.int32)
-    length = torch.empty(rows, P, dtype=torch.int32)
+    order = _buffer((P,), torch.int32)
+    sx, sy = _buffer((P,), pts.dtype), _buffer((P,), pts.dtype)
+    start = _buffer((rows, P), torch.int32)
+    length = _buffer((rows, P), torch.int32)
     starts = torch.empty(ncx * ncy, dtype=torch.int32)
     ends = torch.empty(ncx * ncy, dtype=torch.int32)
     kernel = lib.cell_runs_f32 if pts.dtype == torch.float32 else lib.cell_runs_f64
@@ -1007,10 +1114,10 @@ def table_count(sx: torch.Tensor, sy: torch.Tensor, tagged: torch.Tensor,
         raise ValueError("native table build: a run longer than 62 candidates (one word)")
     records = sx.dtype == torch.float32 and _count_form == "runs"
     if records:  # one cache line per particle: its words, then its runs' starts
-        words = torch.empty((P, RECORD_WORDS), dtype=torch.int64)
+        words = _buffer((P, RECORD_WORDS), torch.int64)
     else:
-        words = torch.empty(start.shape, dtype=torch.int64)
-    counts = torch.empty(P, dtype=torch.int64)
+        words = _buffer(tuple(start.shape), torch.int64)
+    counts = _buffer((P,), torch.int64)
     kernel = {"runs": _lib.table_count_runs, "avx2": _lib.table_count_avx2,
               "scalar": _lib.table_count_f32}[_count_form] \
         if sx.dtype == torch.float32 else _lib.table_count_f64
@@ -1048,8 +1155,8 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
     if not records and words.shape != (5, P):
         raise ValueError(f"native table build: words must be (5, {P}) or "
                          f"({P}, {RECORD_WORDS}) records, got {tuple(words.shape)}")
-    main = torch.empty((K0, P), dtype=torch.int32)  # every slot written by the C
-    inverse = torch.empty(P, dtype=torch.int32)
+    main = _buffer((K0, P), torch.int32)  # every slot written by the C
+    inverse = _buffer((P,), torch.int32)
     tables = [torch.full((K, Q), P, dtype=torch.int32) for _, K, Q, _ in levels]
     slots = [slot.contiguous() for *_, slot in levels]
     for slot in slots:

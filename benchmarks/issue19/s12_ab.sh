@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Twelfth session (issue 19): the benchmark before (07c62b0) and after (the vector
+# records fill and the kept build buffers), alternating, campaign paused, each from a
+# frozen copy of the package:
+#   git archive 07c62b0 torchrings conf | tar -x -C /tmp/s12_before   (and the tree -> s12_after)
+# Usage: bash benchmarks/issue19/s12_ab.sh OUTDIR
+set -x
+O=${1:-/tmp/s12}
+B="python -m torchrings.bench --dtypes float32 --warmup 1000 --settle 80 --steps 60 --repeats 3 --threads 2"
+run() {  # VERSION ARGS...: the bench from /tmp, importing the frozen copy of VERSION
+  local v=$1; shift
+  env -C /tmp env PYTHONPATH=/tmp/s12_$v $B "$@"
+}
+for round in 1 2; do
+  for v in before after; do
+    run $v --sizes 10000,100000 --modes compiled --out $O/s12_${v}_$round.json
+  done
+done
+run after --sizes 10000 --modes eager --out $O/s12_after_10k_eager.json
+run after --sizes 500 --replicas 16 --modes compiled --out $O/s12_after_16x500.json
+run after --sizes 8000 --modes compiled --out $O/s12_after_8000.json
+# replicas against one system, two more rounds, alternating
+for round in 2 3; do
+  run after --sizes 500 --replicas 16 --modes compiled --out $O/s12_after_16x500_$round.json
+  run after --sizes 8000 --modes compiled --out $O/s12_after_8000_$round.json
+done
