@@ -24,3 +24,14 @@ for round in 2 3; do
   run after --sizes 500 --replicas 16 --modes compiled --out $O/s12_after_16x500_$round.json
   run after --sizes 8000 --modes compiled --out $O/s12_after_8000_$round.json
 done
+# a third round of the sizes, and the runner against the bare step (settled N = 10^4)
+for v in before after; do
+  run $v --sizes 10000,100000 --modes compiled --out $O/s12_${v}_3.json
+done
+CK10=$(ls "experiments/campaign/fig4/+experiment=fig4,Pe=0.4,replicas=2"/checkpoints/*.pt | tail -1)
+FROZEN=/tmp/s12_after python benchmarks/issue19/frozen_run.py benchmarks/issue19/runner_overhead.py 3000 300 2 "$CK10" skin=0.65 skin_steps=0 > $O/s12_runner.txt 2>&1
+# 10^4 alone, four more rounds, the order reversed in every other one
+for round in 4 5 6 7; do
+  if [ $((round % 2)) = 0 ]; then vs="after before"; else vs="before after"; fi
+  for v in $vs; do run $v --sizes 10000 --modes compiled --out $O/s12_${v}_10k_$round.json; done
+done
