@@ -4,7 +4,7 @@ one untimed build (twelfth session, issue 19):
 
     REPS=9 python benchmarks/issue19/build_loop.py 100000 2      (N, threads)
 
-The state is ``/tmp/eq_N.pt`` (see ``fill_loop.py``).
+The state is ``/tmp/eq_N.pt`` (see ``build_pieces_native.py``).
 """
 
 # ruff: noqa: E402  (threads are set before the imports)

@@ -9,6 +9,13 @@ runs of a change to the C:
     python -c "from torchrings.bench import equilibrate as e; e(100000, 1, 1000, 0, None, \\
         '/tmp/eq_100000.pt')"
     python benchmarks/issue19/build_pieces_native.py 100000 2
+
+``LOOP=fill`` (or ``count``) instead calls that one pass ``REPS`` times (default 100)
+and prints its mean ms per call: for ``perf record`` and for A/B runs between frozen
+copies of the package (twelfth session):
+
+    LOOP=fill REPS=30 FROZEN=/tmp/s12_before python benchmarks/issue19/frozen_run.py \\
+        benchmarks/issue19/build_pieces_native.py 100000 1
 """
 
 # ruff: noqa: E402  (threads are set before the imports)
@@ -59,13 +66,31 @@ def timed(name, fn, k=7):
     return out
 
 
-timed("cell_runs", lambda: native.cell_runs(pts, radius))
-words, counts = timed("count", lambda: native.table_count(sx, sy, tagged, first, start,
-                                                          length, n, radius**2, same**2))
+def count():
+    return native.table_count(sx, sy, tagged, first, start, length, n, radius**2, same**2)
+
+
+loop = os.environ.get("LOOP")
+if loop is None:
+    timed("cell_runs", lambda: native.cell_runs(pts, radius))
+words, counts = timed("count", count) if loop is None else count()
 cap = st.choose_capacity(counts, None)
 shapes = st.level_shapes(cap)
 cols = [st.overflow_columns(counts, f0, Q) for f0, _, Q in shapes]
-timed("overflow_col", lambda: [st.overflow_columns(counts, f0, Q) for f0, _, Q in shapes])
 levels = [(*sh, sl) for sh, (_, sl) in zip(shapes, cols, strict=True)]
-timed("fill", lambda: native.table_fill(words, start, tagged, first, n, cap[0], levels))
-print(f"N = {N}, P = {P}, capacity {cap}")
+
+
+def fill():
+    return native.table_fill(words, start, tagged, first, n, cap[0], levels)
+
+
+if loop is None:
+    timed("overflow_col", lambda: [st.overflow_columns(counts, f0, Q) for f0, _, Q in shapes])
+    timed("fill", fill)
+    print(f"N = {N}, P = {P}, capacity {cap}")
+else:
+    reps = int(os.environ.get("REPS", "100"))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        {"fill": fill, "count": count}[loop]()
+    print(f"{loop} {(time.perf_counter() - t0) * 1e3 / reps:.2f} ms per call")
