@@ -296,36 +296,61 @@ def _assert_count_matches_torch(s, p, radius):
 
 
 def test_a_kept_buffer_is_reused_only_when_nothing_else_holds_it(monkeypatch):
-    """``native._buffer`` hands out a kept buffer again only once no tensor, view or
-    autograd record holds it; below ``POOL_MIN_BYTES`` every call is a fresh tensor."""
+    """``native._buffer`` lends a block of memory again only once its storage is freed:
+    not while a tensor, a view, a storage object, a NumPy array or an autograd record
+    holds it; a storage moved to shared memory lets it go; inference mode gives inference
+    tensors, as ``torch.empty`` does; below ``POOL_MIN_BYTES`` nothing is kept."""
+    import warnings
+
     monkeypatch.setattr(native, "POOL_MIN_BYTES", 64)
     native.release_buffers()
-    a = native._buffer((100,), torch.int32)
-    b = native._buffer((100,), torch.int32)
-    assert a.data_ptr() != b.data_ptr()  # a is still held
+
+    def lease():
+        return native._buffer((100,), torch.int32)
+
+    def next_ptr():  # the block the next lease gets (the lease is dropped at once)
+        return lease().data_ptr()
+
+    a = lease()
     pa = a.data_ptr()
+    assert pa % native.POOL_ALIGN == 0
+    assert lease().data_ptr() != pa  # a is still held
     del a
-    c = native._buffer((100,), torch.int32)
-    assert c.data_ptr() == pa  # released: reused
-    view = c[3:]
-    del c
-    assert native._buffer((100,), torch.int32).data_ptr() != pa  # a view holds it
-    del view
-    d = native._buffer((100,), torch.int32)
-    assert d.data_ptr() == pa
-    x = torch.ones(100, requires_grad=True)
-    y = (x * d).sum()  # autograd saves d
-    del d
-    assert native._buffer((100,), torch.int32).data_ptr() != pa
-    del y
-    assert native._buffer((100,), torch.int32).data_ptr() == pa
-    assert native._buffer((100,), torch.int64).dtype == torch.int64  # no reuse across dtypes
-    assert native._buffer((50, 2), torch.int32).shape == (50, 2)  # nor across shapes
-    n_kept = len(native._pool.kept)
+    assert next_ptr() == pa  # released: reused
+    def typed_storage(t):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # TypedStorage is deprecated
+            return t.storage()
+
+    holders = {
+        "view": lambda t: t[3:],
+        "storage": lambda t: t.untyped_storage(),
+        "typed storage": typed_storage,
+        "numpy": lambda t: t.numpy(),
+        "autograd": lambda t: (torch.ones(100, requires_grad=True) * t).sum(),
+    }
+    for name, hold in holders.items():
+        t = lease()
+        p = t.data_ptr()
+        held = hold(t)
+        del t
+        assert next_ptr() != p, name
+        del held
+        assert next_ptr() == p, name
+    shared = lease()
+    p = shared.data_ptr()
+    shared.share_memory_()
+    assert shared.data_ptr() != p and next_ptr() == p  # the shared copy let the block go
+    with torch.inference_mode():
+        assert lease().is_inference()
+    assert not lease().is_inference()
+    assert lease().view(10, 10).shape == (10, 10)
+    assert native._buffer((50,), torch.int64).dtype == torch.int64  # same bytes, new dtype
+    kept = len(native._pool_free)
     native._buffer((4,), torch.int32)  # 16 bytes, below POOL_MIN_BYTES: not kept
-    assert len(native._pool.kept) == n_kept
+    assert len(native._pool_free) == kept
     native.release_buffers()
-    assert native._pool.kept == []
+    assert native._pool_free == []
 
 
 def test_builds_on_kept_buffers_equal_fresh_builds(monkeypatch):

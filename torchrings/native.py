@@ -52,14 +52,15 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import tokenize
+import weakref
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import torch
 
 log = logging.getLogger("torchrings")
@@ -1018,48 +1019,57 @@ def _ptr(t: torch.Tensor, dtype: torch.dtype, name: str, op: str = "native table
 
 #: Buffers of at least this many bytes are kept for reuse by :func:`_buffer`.
 POOL_MIN_BYTES = 1 << 22
-#: Buffers kept per thread (a build takes about 10; older ones are dropped).
+#: Free buffers kept (a build takes about 10; the oldest beyond these are dropped).
 POOL_SIZE = 12
+#: Alignment (bytes) of a kept buffer's first element, as torch's CPU allocator gives.
+POOL_ALIGN = 64
 
-_pool = threading.local()
-
-
-def _refs_at(kept: list[torch.Tensor], k: int) -> tuple[int, int, int]:
-    """The holders of ``kept[k]``: Python references, TensorImpl and storage uses."""
-    t = kept[k]
-    return (sys.getrefcount(t), t._use_count(),
-            torch._C._storage_Use_Count(t.untyped_storage()._cdata))
+_pool_lock = threading.Lock()
+_pool_free: list[np.ndarray] = []
 
 
-#: What :func:`_refs_at` counts for a buffer that only the pool holds.
-_UNHELD = _refs_at([torch.empty(1)], 0)
+def _give_back(block: np.ndarray) -> None:
+    """A leased block's last holder is gone: keep it for the next lease."""
+    with _pool_lock:
+        _pool_free.append(block)
+        del _pool_free[:-POOL_SIZE]
 
 
 def _buffer(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """``torch.empty(shape, dtype=dtype)``, but a large one is a kept buffer of that
-    shape that nothing else holds any more (no Python reference, view, autograd record
-    or compiled graph), where there is one. At 10^6 particles a fresh table's pages
-    cost more to fault in than the C pass costs to fill them (``benchmarks/RESULTS.md``,
-    issue 19, twelfth session); the build's temporaries and the tables of the last two
-    builds are reused instead."""
+    """``torch.empty(shape, dtype=dtype)``; a large one is made in a kept block of memory
+    that nothing holds any more, where there is one. At 10^6 particles a fresh table's
+    pages cost more to fault in than the C pass costs to fill them (``benchmarks/
+    RESULTS.md``, issue 19, twelfth session), so the build's arrays reuse the memory of
+    the arrays of earlier builds that have been dropped.
+
+    A block is lent through a NumPy view of it (:func:`torch.frombuffer`): the tensor's
+    storage holds that view until the storage itself is freed, that is until no
+    tensor, view, storage object, NumPy array or autograd record refers to it any more.
+    Only then does the block return to the pool (a finalizer on the view), so memory in
+    use is never handed out twice. A storage moved to shared memory no longer uses it."""
     size = torch.Size(shape)
-    if size.numel() * dtype.itemsize < POOL_MIN_BYTES:
+    nbytes = size.numel() * dtype.itemsize
+    if nbytes < POOL_MIN_BYTES:
         return torch.empty(size, dtype=dtype)
-    kept: list[torch.Tensor] | None = getattr(_pool, "kept", None)
-    if kept is None:
-        kept = _pool.kept = []
-    for k in range(len(kept)):
-        if kept[k].shape == size and kept[k].dtype == dtype and _refs_at(kept, k) == _UNHELD:
-            kept.append(kept.pop(k))  # the most recently used last
-            return kept[-1]
-    kept.append(torch.empty(size, dtype=dtype))
-    del kept[:-POOL_SIZE]
-    return kept[-1]
+    block = None
+    with _pool_lock:
+        for k in range(len(_pool_free) - 1, -1, -1):  # the most recently freed first
+            if _pool_free[k].nbytes == nbytes + POOL_ALIGN:
+                block = _pool_free.pop(k)
+                break
+    if block is None:
+        block = np.empty(nbytes + POOL_ALIGN, dtype=np.uint8)
+    offset = -block.ctypes.data % POOL_ALIGN
+    lease = block[offset:offset + nbytes]
+    weakref.finalize(lease, _give_back, block)
+    return torch.frombuffer(lease, dtype=dtype).view(size)
 
 
 def release_buffers() -> None:
-    """Drop this thread's kept buffers (:func:`_buffer`)."""
-    _pool.kept = []
+    """Drop the kept free blocks of :func:`_buffer` (blocks in use are dropped when their
+    tensors are)."""
+    with _pool_lock:
+        _pool_free.clear()
 
 
 def cell_runs(points: torch.Tensor, radius: float
