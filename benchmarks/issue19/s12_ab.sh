@@ -35,3 +35,8 @@ for round in 4 5 6 7; do
   if [ $((round % 2)) = 0 ]; then vs="after before"; else vs="before after"; fi
   for v in $vs; do run $v --sizes 10000 --modes compiled --out $O/s12_${v}_10k_$round.json; done
 done
+# the final code (the pool lending through torch.frombuffer, ce2c4ff): two more rounds
+for round in 8 9; do
+  if [ $((round % 2)) = 0 ]; then vs="after before"; else vs="before after"; fi
+  for v in $vs; do run $v --sizes 10000,100000 --modes compiled --out $O/s12_${v}_$round.json; done
+done
