@@ -43,6 +43,7 @@ rounding when eager); so does :func:`disabled` (tests, A/B benchmarks).
 from __future__ import annotations
 
 import ast
+import collections
 import ctypes
 import hashlib
 import inspect
@@ -1026,13 +1027,14 @@ POOL_ALIGN = 64
 
 _pool_lock = threading.Lock()
 _pool_free: list[np.ndarray] = []
+#: Blocks given back since the last lease (a finalizer may run anywhere, even inside
+#: the lock's block during a garbage collection, so it only appends here).
+_pool_returned: collections.deque[np.ndarray] = collections.deque()
 
 
 def _give_back(block: np.ndarray) -> None:
     """A leased block's last holder is gone: keep it for the next lease."""
-    with _pool_lock:
-        _pool_free.append(block)
-        del _pool_free[:-POOL_SIZE]
+    _pool_returned.append(block)
 
 
 def _buffer(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
@@ -1053,6 +1055,9 @@ def _buffer(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         return torch.empty(size, dtype=dtype)
     block = None
     with _pool_lock:
+        while _pool_returned:
+            _pool_free.append(_pool_returned.popleft())
+        del _pool_free[:-POOL_SIZE]
         for k in range(len(_pool_free) - 1, -1, -1):  # the most recently freed first
             if _pool_free[k].nbytes == nbytes + POOL_ALIGN:
                 block = _pool_free.pop(k)
@@ -1061,7 +1066,7 @@ def _buffer(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         block = np.empty(nbytes + POOL_ALIGN, dtype=np.uint8)
     offset = -block.ctypes.data % POOL_ALIGN
     lease = block[offset:offset + nbytes]
-    weakref.finalize(lease, _give_back, block)
+    weakref.finalize(lease, _give_back, block).atexit = False  # nothing to keep at exit
     return torch.frombuffer(lease, dtype=dtype).view(size)
 
 
@@ -1069,6 +1074,7 @@ def release_buffers() -> None:
     """Drop the kept free blocks of :func:`_buffer` (blocks in use are dropped when their
     tensors are)."""
     with _pool_lock:
+        _pool_returned.clear()
         _pool_free.clear()
 
 
