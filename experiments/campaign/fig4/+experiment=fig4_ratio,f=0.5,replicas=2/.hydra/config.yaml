@@ -20,7 +20,7 @@ threads: 1
 skin: 1.0
 skin_steps: 20
 check_every: 1
-out: experiments/campaign/fig4
+out: /work/main/experiments/campaign/fig4
 'N': 10000
 'n': 10
 f: 0.5

@@ -121,7 +121,7 @@ hydra:
     - snapshot_every=500
     - keep_checkpoints=1
     - progress_every=60
-    - out=experiments/campaign/fig4
+    - out=/work/main/experiments/campaign/fig4
   job:
     name: run
     chdir: false
@@ -139,7 +139,7 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /tmp/frozen_campaign
     config_sources:
     - path: hydra.conf
       schema: pkg

@@ -9,4 +9,4 @@
 - snapshot_every=500
 - keep_checkpoints=1
 - progress_every=60
-- out=experiments/campaign/fig4
+- out=/work/main/experiments/campaign/fig4

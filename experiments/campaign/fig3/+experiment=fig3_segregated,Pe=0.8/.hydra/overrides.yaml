@@ -1,0 +1,10 @@
+- +experiment=fig3_segregated
+- Pe=0.8
+- t_max=10000
+- threads=1
+- compile=true
+- keep_checkpoints=1
+- frame_every=1000
+- checkpoint_every=100
+- progress_every=60
+- out=/work/main/experiments/campaign/fig3

@@ -1,0 +1,12 @@
+- +experiment=fig4
+- Pe=0.2
+- replicas=2
+- t_max=10000
+- compile=true
+- threads=1
+- checkpoint_every=50
+- frame_every=1000
+- snapshot_every=500
+- keep_checkpoints=1
+- progress_every=60
+- out=/work/main/experiments/campaign/fig4

@@ -1,0 +1,11 @@
+- +experiment=fig4_size
+- Pe=0.2
+- t_max=6000
+- compile=true
+- threads=1
+- checkpoint_every=50
+- frame_every=1000
+- snapshot_every=1000
+- keep_checkpoints=1
+- progress_every=60
+- out=/work/main/experiments/campaign/fig4
