@@ -317,6 +317,7 @@ def test_a_kept_buffer_is_reused_only_when_nothing_else_holds_it(monkeypatch):
     assert lease().data_ptr() != pa  # a is still held
     del a
     assert next_ptr() == pa  # released: reused
+
     def typed_storage(t):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # TypedStorage is deprecated
