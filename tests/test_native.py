@@ -250,7 +250,7 @@ def test_vectorized_count_pass_equals_the_scalar_one(monkeypatch, scale):
         monkeypatch.setattr(native, "_count_form", form)
         tables[form] = compiled_step_pairs(s.positions, s.system, s.n_systems, s.types,
                                            nl.radius, p.sigma + 1.0, None,
-                                           nl.placement_margin, compile_runs=False)
+                                           compile_runs=False)
     a = tables["scalar"]
     for b in (tables["avx2"], tables["runs"]):
         assert a.capacity == b.capacity
@@ -370,8 +370,7 @@ def test_builds_on_kept_buffers_equal_fresh_builds(monkeypatch):
 
     def build(s):
         return compiled_step_pairs(s.positions, s.system, s.n_systems, s.types, nl.radius,
-                                   p.sigma + 1.0, None, nl.placement_margin,
-                                   compile_runs=False)
+                                   p.sigma + 1.0, None, compile_runs=False)
 
     native.release_buffers()
     fresh = [build(s) for s in states]  # below POOL_MIN_BYTES: fresh tensors

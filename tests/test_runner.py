@@ -209,9 +209,9 @@ def test_identity_of_jobs_without_replica_seed_is_unchanged() -> None:
 def test_replica_seed_gives_common_starts(tmp_path: Path) -> None:
     """Replicas with the same ``replica_seed`` offset start from the same configuration
     and get the same noise: at equal parameters they stay equal, and equal to the seed
-    ``seed + offset`` run alone (to rounding: the batch rebuilds its table when any
-    replica needs it, the single run on its own schedule, so their pair sums are added in
-    different orders); a different offset gives a different start."""
+    ``seed + offset`` run alone (to rounding: the batch's table has its own capacity and
+    rebuilds replicas close to their limit with the one that needs it, so their pair sums
+    may be added in different orders); a different offset gives a different start."""
     common = ["seed=3", "replicas=3", "replica_seed=[2,2,3]", "replica_Lambda=[1.5,1.5,1.5]"]
     run([*SMALL, *common, "t_max=1", f"out={tmp_path / 'a'}"], cwd=tmp_path)
     run([*SMALL, "seed=5", "Lambda=1.5", "t_max=1", f"out={tmp_path / 'b'}"], cwd=tmp_path)

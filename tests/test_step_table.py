@@ -55,7 +55,7 @@ def _compiled(state, params, capacity=None, build="torch"):
         assert native.build_active(state.positions) == (build == "native")
         return compiled_step_pairs(state.positions, state.system, state.n_systems,
                                    state.types, nl.radius, params.sigma + SKIN, capacity,
-                                   nl.placement_margin, adapt=capacity is None)
+                                   adapt=capacity is None)
 
 
 def _assert_same(a, b):

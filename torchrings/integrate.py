@@ -37,8 +37,9 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
             and ``sqrt(2 D_R dt)`` of each ring (its replica's).
         k: :func:`torchrings.kernels.step_constants`.
 
-    ``d2`` is the largest squared displacement of ``x_new`` from ``reference`` (0-d), for
-    the rebuild check, computed here so that it costs no extra pass and no sync.
+    ``d2`` is the largest squared displacement of each ring's particles from
+    ``reference`` (``(R,)``; the Verlet list reduces it per replica), for the rebuild
+    check, computed here so that it costs no extra pass and no sync.
     """
     xx, yy, fx, fy = step_force_planes(x, pairs, lam_rows, k)
     nx = xx + k.dt * ((torch.cos(theta) * v0)[:, None] + k.mu * fx)
@@ -46,7 +47,7 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
     x_new = torch.stack([nx, ny], dim=-1)
     theta_new = theta + noise * xi
     d = x_new - reference
-    d2 = (d * d).sum(-1).max()
+    d2 = (d * d).sum(-1).amax(1)
     return x_new, theta_new, d2
 
 

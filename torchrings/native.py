@@ -687,7 +687,7 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
 #: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
 #: (with a warning) until the C has the term too and this line the new value: so a new
 #: pair term is never silently left out of the step.
-MIRRORED = "c5a9c47558ecea63:52d0bd90a86e5172:0ed4f002c681ffc7"
+MIRRORED = "c5a9c47558ecea63:52d0bd90a86e5172:d76061b33fae00f8"
 
 #: The float32 count pass: ``"runs"`` (one particle at a time, the candidates of each of
 #: its stencil runs 8 a vector: contiguous loads, no gathers; ``benchmarks/RESULTS.md``,
@@ -1078,9 +1078,10 @@ def release_buffers() -> None:
         _pool_free.clear()
 
 
-def cell_runs(points: torch.Tensor, radius: float
+def cell_runs(points: torch.Tensor, radius: float, replicas: int = 1
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`torchrings.neighbors.cell_runs` of ``(P, 2)`` float32 or float64 CPU points,
+    """:func:`torchrings.neighbors.cell_runs` of ``(P, 2)`` float32 or float64 CPU points
+    (``replicas`` equal blocks, each gridded alone),
     with the sort (a stable counting sort by cell) and the stencil runs in C:
     ``(order, sx, sy, start, length)``, the same integers and coordinates. The cells are
     :func:`torchrings.neighbors.cell_ids`' (in torch, so that every point falls in the
@@ -1094,7 +1095,7 @@ def cell_runs(points: torch.Tensor, radius: float
         raise TypeError(f"native cell_runs: points must be (P, 2) float32 or float64 on the "
                         f"CPU, got {tuple(points.shape)} {points.dtype} on {points.device}")
     pts = points.detach().contiguous()
-    cid, ncx, ncy = cell_ids(pts, radius)
+    cid, ncx, ncy = cell_ids(pts, radius, replicas)
     cid = cid.contiguous()
     rows = 2 * CELLS_PER_CUTOFF + 1
     order = _buffer((P,), torch.int32)

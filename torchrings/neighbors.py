@@ -32,6 +32,15 @@ CELLS_PER_CUTOFF = 2
 #: With ``check_every > 1``: factor on the last seen per-step displacement when planning
 #: the next check (the list must last until then).
 SPEED_MARGIN = 1.5
+#: Per-replica rebuilds (:meth:`VerletList.update`): when one replica's list has run out
+#: (a particle moved ``skin/2``), the replicas past this fraction of ``skin/2`` are
+#: rebuilt with it, in the same build; the others keep their lists. 0 rebuilds every
+#: replica whenever one needs it; 1 only those that need it. Replicas that move alike
+#: are then rebuilt together (one build, as a whole batch: a build's fixed cost makes
+#: several small ones dearer), and a replica that moves at a fraction of the speed of
+#: the others is not rebuilt with them (benchmarks/RESULTS.md, issue 19, thirteenth
+#: session).
+REBUILD_ALONG = 0.5
 #: Adaptive skin (``target_steps > 0``): lists over which the mean list life is measured
 #: before the skin is reconsidered, the step in which the skin moves, and the relative
 #: change below which it stays (twice that to reverse the last move), so that the skin,
@@ -96,30 +105,63 @@ def check_finite(points: torch.Tensor) -> None:
                          "(is dt too large for the stiffness?)")
 
 
-def cell_ids(points: torch.Tensor, radius: float) -> tuple[torch.Tensor, int, int]:
-    """The cell of each of ``(P, 2)`` points (cells ``radius / CELLS_PER_CUTOFF`` wide,
-    from the points' lower left corner): ``(cid, ncx, ncy)``, ``cid`` int32 row major
-    (``x + ncx y``) on an ``ncx x ncy`` grid. Points that are not finite raise
+def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
+             ) -> tuple[torch.Tensor, int, int]:
+    """The cell of each of ``(P, 2)`` points (cells ``radius / CELLS_PER_CUTOFF`` wide):
+    ``(cid, ncx, ncy)``, ``cid`` int32 row major (``x + ncx y``) on an ``ncx x ncy`` grid.
+
+    With ``replicas = B > 1`` the points are ``B`` equal contiguous blocks (one per
+    replica), and each block is gridded on its own: from its own lower left corner, as if
+    it were alone, its cells then shifted by whole cells into its own tile of a square
+    grid of tiles (:func:`replica_tiles`). So a replica's cells, their order and the
+    points in them are those of the replica alone: a build of any set of replicas gives
+    each replica's rows exactly as its build alone does (the per-replica rebuilds of
+    :meth:`VerletList.update` rely on it). Points that are not finite raise
     :func:`check_finite`'s error (they make the grid's extent NaN or inf, which the
     extent's check catches: no pass of its own)."""
     cell = float(radius) / CELLS_PER_CUTOFF
-    lo = points.min(dim=0).values
-    fxy = torch.floor((points - lo) / cell)
-    top = fxy.max(dim=0).values.tolist()  # checked before the int32 cast, which would wrap
+    P = points.shape[0]
+    blocks = points.reshape(int(replicas), P // int(replicas), 2) if P else points[None]
+    lo = blocks.amin(dim=1, keepdim=True) if P else points.new_zeros(1, 1, 2)
+    fxy = torch.floor((blocks - lo) / cell)
+    top = (fxy.amax(dim=(0, 1)) if P else points.new_zeros(2)).tolist()
+    # checked before the int32 cast, which would wrap
     if not (top[0] < 1 << 31 and top[1] < 1 << 31):
         check_finite(points)
         raise ValueError(f"points spread over {top[0] + 1:.3g} x {top[1] + 1:.3g} cells of "
                          f"width {cell:g}: too many for int32 cell ids (a particle far away "
                          "or not finite: has the system blown up?)")
-    ncx, ncy = int(top[0]) + 1, int(top[1]) + 1
+    wx, wy = int(top[0]) + 1, int(top[1]) + 1
+    cols, rows, gap = replica_tiles(int(replicas))
+    ncx, ncy = cols * (wx + gap) - gap, rows * (wy + gap) - gap
     if ncx * ncy >= 1 << 31:
         raise ValueError(f"{ncx} x {ncy} cells of width {cell:g}: too many for int32 cell "
                          "ids (are the points spread over a huge area?)")
     cxy = fxy.to(torch.int32)
+    if replicas > 1:  # each replica's cells into its tile (whole cells: exact)
+        b = torch.arange(int(replicas), device=points.device, dtype=torch.int32)
+        tile = torch.stack([(b % cols) * (wx + gap), (b // cols) * (wy + gap)], dim=1)
+        cxy = cxy + tile[:, None, :]
+    cxy = cxy.reshape(-1, 2)
     return cxy[:, 0] + ncx * cxy[:, 1], ncx, ncy
 
 
-def cell_sort(points: torch.Tensor, radius: float
+#: Empty cells between two replicas' tiles of :func:`cell_ids` (more than a stencil's
+#: reach, so that no stencil run of one replica holds a cell of another).
+TILE_GAP = CELLS_PER_CUTOFF + 1
+
+
+def replica_tiles(replicas: int) -> tuple[int, int, int]:
+    """``(columns, rows, gap)`` of :func:`cell_ids`' square grid of replica tiles (tile
+    ``b`` at column ``b % columns``, row ``b // columns``; ``gap`` empty cells between
+    tiles). One replica: one tile, no gap (the plain grid)."""
+    if replicas <= 1:
+        return 1, 1, 0
+    cols = int(math.ceil(math.sqrt(replicas)))
+    return cols, -(-replicas // cols), TILE_GAP
+
+
+def cell_sort(points: torch.Tensor, radius: float, replicas: int = 1
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
                          torch.Tensor]:
     """Sort ``(P, 2)`` points by cell (:func:`cell_ids`).
@@ -127,9 +169,10 @@ def cell_sort(points: torch.Tensor, radius: float
     Returns ``(order, sorted_points, sorted_cell, shape, starts, ends)``: the stable
     cell-sorted order (int64), the points in that order, their cell ids (int32, row
     major), ``shape = (ncx, ncy)`` (int64 tensor) and the first and one-past-last sorted
-    position of each cell (int32). The first half of :func:`cell_runs`.
+    position of each cell (int32). The first half of :func:`cell_runs` (``replicas`` as
+    in :func:`cell_ids`).
     """
-    cid, ncx, ncy = cell_ids(points, radius)
+    cid, ncx, ncy = cell_ids(points, radius, replicas)
     scid, order = torch.sort(cid, stable=True)
     counts = torch.bincount(cid, minlength=ncx * ncy)
     ends = torch.cumsum(counts, 0).to(torch.int32)
@@ -159,7 +202,8 @@ def stencil_runs(sorted_cell: torch.Tensor, shape: torch.Tensor, starts: torch.T
 
 
 def cell_runs(points: torch.Tensor, radius: float,
-              runs: Callable[..., tuple[torch.Tensor, torch.Tensor]] = stencil_runs
+              runs: Callable[..., tuple[torch.Tensor, torch.Tensor]] = stencil_runs,
+              replicas: int = 1
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sort ``(P, 2)`` points by cell; return ``(order, sx, sy, start, length)``.
 
@@ -170,17 +214,20 @@ def cell_runs(points: torch.Tensor, radius: float,
     :func:`stencil_runs` or its compiled form; both in C, :func:`torchrings.native.cell_runs`,
     where :func:`torchrings.native.build_active`: the same integers and coordinates).
     Used by :func:`neighbor_pairs` and by the compiled build (:mod:`torchrings.step_table`).
+    ``replicas``: the points are that many equal blocks, each gridded alone
+    (:func:`cell_ids`); the coordinates are the points' own, never shifted.
     """
     if native.build_active(points):  # the same sort and runs in C
-        return native.cell_runs(points, radius)
-    order, sp, scid, shape, starts, ends = cell_sort(points, radius)
+        return native.cell_runs(points, radius, replicas)
+    order, sp, scid, shape, starts, ends = cell_sort(points, radius, replicas)
     start, length = runs(scid, shape, starts, ends)
     return (order.to(torch.int32), sp[:, 0].contiguous(), sp[:, 1].contiguous(),
             start.contiguous(), length.to(torch.int32).contiguous())
 
 
-def neighbor_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def neighbor_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = None,
+                   replicas: int = 1
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """All ordered pairs ``(i, j)``, ``i != j``, with ``|x_i - x_j| <= cutoff``.
 
     Args:
@@ -189,6 +236,8 @@ def neighbor_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = 
         ring_size: if given, points are particles of rings of this size (ring
             ``i // ring_size``) and bonded neighbours (same ring, adjacent index) are
             excluded.
+        replicas: the points are that many equal contiguous blocks (replicas), each
+            searched on its own grid (:func:`cell_ids`); no pair joins two blocks.
 
     Returns:
         ``(i, j, d2, group)``: int32 ``i``, ``j``, the squared distance ``d2`` (dtype of
@@ -202,7 +251,7 @@ def neighbor_pairs(points: torch.Tensor, cutoff: float, ring_size: int | None = 
     empty = torch.empty(0, dtype=torch.int32, device=device)
     if P == 0:
         return empty, empty, pts.new_empty(0), empty
-    order, sx, sy, start, length = cell_runs(pts, cutoff)
+    order, sx, sy, start, length = cell_runs(pts, cutoff, replicas=replicas)
     seg_lo = start.T.contiguous()  # (P, rows): the runs of each point, contiguous
     seg_len = length.T.to(torch.int64).contiguous()
     cut2 = cutoff * cutoff
@@ -427,7 +476,10 @@ class VerletList:
         # the range holds the first skin, so that a move to grow never shrinks it
         self.skin_range = (min(float(skin_range[0]), self.skin),
                            max(float(skin_range[1]), self.skin))
-        self.age = 0
+        self.steps = 0
+        self.n_systems = 1
+        self.n_replica_builds = 0
+        self._built_at: list[int] = [0]
         self.window = [0, 0, 0, 0]
 
     def __repr__(self) -> str:
@@ -449,45 +501,69 @@ class VerletList:
         return self._table
 
     def build(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int) -> None:
-        """Rebuild from ``(R, n, 2)`` positions (replicas placed apart)."""
+        """Rebuild from ``(R, n, 2)`` positions of ``n_systems`` replicas (each gridded
+        alone: :func:`cell_ids`)."""
         self._search(positions, system, n_systems)
         self.reference = positions.detach().clone()
-        self.n_builds += 1
-        self._forget_motion()
+        self._built(None, n_systems)
 
-    def mark_built(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int
-                   ) -> None:
+    def mark_built(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int,
+                   replicas: list[int] | None = None) -> None:
         """Record a build done elsewhere (the compiled step table) at ``positions``; the
-        pair list and :attr:`table` of these positions are then searched on first use."""
+        pair list and :attr:`table` of these positions are then searched on first use.
+        ``replicas``: only those were rebuilt (their list positions become
+        ``positions``'; the others' stay)."""
         self.pair_i = self.pair_j = self.pair_d2 = self.pair_group = None
         self.counts = self._table = None
-        self.reference = positions.detach().clone()
+        x = positions.detach()
+        if replicas is None or self.reference is None:
+            self.reference = x.clone()
+        else:
+            rep = torch.tensor(replicas, device=x.device)
+            self.reference.view(n_systems, -1, *x.shape[1:]).index_copy_(
+                0, rep, x.view(n_systems, -1, *x.shape[1:]).index_select(0, rep))
         self._pending = (system, n_systems)
+        self._built(replicas, n_systems)
+
+    def _built(self, replicas: list[int] | None, n_systems: int) -> None:
+        """Count a build of ``replicas`` (None: all ``n_systems``) and restart their lists'
+        ages and the motion kept since the last build."""
         self.n_builds += 1
+        if replicas is None or len(self._built_at) != n_systems:
+            self._built_at = [self.steps] * n_systems
+            self.n_replica_builds += n_systems
+        else:
+            for b in replicas:
+                self._built_at[b] = self.steps
+            self.n_replica_builds += len(replicas)
+        self.n_systems = n_systems
         self._forget_motion()
+
+    @property
+    def age(self) -> list[int]:
+        """Steps taken with each replica's current list (one entry per replica)."""
+        return [self.steps - b for b in self._built_at]
+
+    @age.setter
+    def age(self, value: int | list[int]) -> None:
+        ages = [int(value)] * max(len(self._built_at), 1) if isinstance(value, int) else value
+        self._built_at = [self.steps - int(a) for a in ages]
 
     def ensure_pairs(self) -> None:
         """Search the pairs of the last :meth:`mark_built` positions if not done yet."""
         if self.pair_i is None and self._pending is not None and self.reference is not None:
             self._search(self.reference, *self._pending)
 
-    @property
-    def placement_margin(self) -> float:
-        """Gap between replicas' tiles in the search (see :func:`replica_offsets`)."""
-        return 4.0 * self.radius
-
     def _search(self, positions: torch.Tensor, system: torch.Tensor, n_systems: int) -> None:
         R, n, _ = positions.shape
         pts = positions.detach()
-        if n_systems > 1:
-            pts = pts + replica_offsets(pts, system, n_systems,
-                                        self.placement_margin)[:, None, :]
         P = R * n
         self.pair_i = self.pair_j = self.pair_d2 = self.pair_group = None  # free first
         self._table = None
         self._pending = None
         check_finite(pts)
-        i, j, d2, group = neighbor_pairs(pts.reshape(P, 2), self.radius, ring_size=n)
+        i, j, d2, group = neighbor_pairs(pts.reshape(P, 2), self.radius, ring_size=n,
+                                         replicas=n_systems)
         counts = torch.bincount(i, minlength=P)
         max_count = int(counts.max()) if i.numel() else 0
         if max_count > self.capacity:
@@ -504,22 +580,29 @@ class VerletList:
         """Largest particle displacement since the last build (a 0-d tensor)."""
         return (positions - self.reference).norm(dim=-1).max()
 
+    def replica_d2(self, d2: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` per-replica maxima of per-ring (or per-particle) squared displacements
+        ``d2`` of the ``B`` replicas of the last build (contiguous, equal blocks)."""
+        return d2.reshape(self.n_systems, -1).amax(1)
+
     # ------------------------------------------------------------------ rebuild policy
     def _forget_motion(self) -> None:
         self.disp2 = self.disp = None
         self.dmax2 = self.vmax2 = None
-        self.age = 0
 
-    def _adapt_skin(self) -> None:
-        """Before a rebuild that the policy asked for: retire the current list into the
-        window and, once the window holds :data:`SKIN_WINDOW` lists and
-        :data:`SKIN_WINDOW_STEPS` steps, choose the skin of the next ones (see the class
-        docstring)."""
+    def _adapt_skin(self, replicas: list[int] | None = None) -> None:
+        """Before a rebuild that the policy asked for: retire the current lists of
+        ``replicas`` (None: all) into the window and, once the window holds
+        :data:`SKIN_WINDOW` lists and :data:`SKIN_WINDOW_STEPS` steps per replica, choose
+        the skin of the next ones (see the class docstring)."""
         if not self.target_steps or self.window[3] >= SKIN_CHANGES_MAX:
             return
-        self.window[0] += self.age
-        self.window[1] += 1
-        if self.window[1] < SKIN_WINDOW or self.window[0] < SKIN_WINDOW_STEPS:
+        ages = self.age
+        retired = ages if replicas is None else [ages[b] for b in replicas]
+        B = len(ages)
+        self.window[0] += sum(retired)
+        self.window[1] += len(retired)
+        if self.window[1] < SKIN_WINDOW * B or self.window[0] < SKIN_WINDOW_STEPS * B:
             return
         life = self.window[0] / self.window[1]
         self.window[:2] = [0, 0]
@@ -540,41 +623,59 @@ class VerletList:
         """True when the list was built, for positions of this shape."""
         return self.reference is not None and self.reference.shape == positions.shape
 
-    def displacement(self, positions: torch.Tensor) -> float:
-        """Largest displacement of ``positions`` since the last build (from the step's
-        ``d2`` when it was recorded for them, else computed: a host sync)."""
+    def displacements(self, positions: torch.Tensor) -> list[float]:
+        """Largest displacement of ``positions`` since the last build, per replica (from
+        the step's ``d2`` when it was recorded for them, else computed: a host sync)."""
         if self.disp is not None and self.disp_for is positions:
             return self.disp
         if self.disp2 is not None and self.disp_for is positions:
-            return float(self.disp2) ** 0.5
-        return float(self.max_displacement(positions))
+            return self.disp2.sqrt().tolist()
+        d = positions - self.reference
+        return self.replica_d2((d * d).sum(-1)).sqrt().tolist()
+
+    def displacement(self, positions: torch.Tensor) -> float:
+        """Largest displacement of ``positions`` since the last build (all replicas)."""
+        return max(self.displacements(positions))
 
     def record(self, before: torch.Tensor, after: torch.Tensor, d2: torch.Tensor
-               ) -> float | None:
-        """After a step from ``before`` to ``after``: keep ``d2``, the largest squared
-        displacement of ``after`` from the list positions (0-d, computed by the step).
+               ) -> list[float] | None:
+        """After a step from ``before`` to ``after``: keep ``d2``, the ``(B,)`` largest
+        squared displacement of each replica of ``after`` from the list positions
+        (:meth:`replica_d2` of the step's).
 
-        With ``check_every = 1`` returns its root (one host sync per step, which the
+        With ``check_every = 1`` returns their roots (one host sync per step, which the
         rebuild check needs anyway); otherwise updates the device-side interval maxima
         (no sync) and returns None.
         """
         self.disp2, self.disp_for = d2, after
         self.disp = None
-        self.age += 1
+        self.steps += 1
         if self.check_every > 1:
             dx = after - before
-            v2 = (dx * dx).sum(-1).max()
+            v2 = self.replica_d2((dx * dx).sum(-1))
             self.dmax2 = d2 if self.dmax2 is None else torch.maximum(self.dmax2, d2)
             self.vmax2 = v2 if self.vmax2 is None else torch.maximum(self.vmax2, v2)
             return None
-        self.disp = float(d2) ** 0.5
+        self.disp = d2.sqrt().tolist()
         return self.disp
 
-    def update(self, positions: torch.Tensor, rebuild: Callable[[], None],
+    def _due(self, reach: list[float], half: float) -> list[int] | None:
+        """The replicas to rebuild when one's ``reach`` (its displacement, plus a step's
+        margin at sparse checks) has passed ``half``: those past ``REBUILD_ALONG * half``
+        too (None: all of them)."""
+        due = [b for b, r in enumerate(reach) if r > REBUILD_ALONG * half]
+        return None if len(due) == len(reach) else due
+
+    def update(self, positions: torch.Tensor, rebuild: Callable[[list[int] | None], None],
                max_motion: float, diverged: Callable[[float | None], None],
                stale: bool = False) -> None:
-        """Before a step at ``positions``: call ``rebuild()`` (which builds this list, by
-        :meth:`build` or :meth:`mark_built`) when the policy says so.
+        """Before a step at ``positions``: call ``rebuild(replicas)`` (which builds this
+        list, by :meth:`build` or :meth:`mark_built`) when the policy says so, with the
+        replicas whose lists must be rebuilt (None: all).
+
+        Each replica's list lasts until one of *its* particles has moved ``skin/2``:
+        a replica whose particles stayed is not rebuilt with the one whose particle
+        moved, except where it is close to its own limit too (:data:`REBUILD_ALONG`).
 
         ``max_motion``: the largest per-step motion of a stable run; a larger one seen
         at a sparse check, or a non-finite displacement, calls ``diverged(motion)``
@@ -582,7 +683,7 @@ class VerletList:
         are gone (rebuild now, as for a list never built).
         """
         if stale or not self.is_built_for(positions):
-            rebuild()
+            rebuild(None)
             self.since_check = 0
             self.next_check = self._safe_steps(0.0)
             return
@@ -592,15 +693,18 @@ class VerletList:
         self.since_check = 0
         half = 0.5 * self.skin
         if self.check_every == 1:
-            if self.displacement(positions) > half:
-                self._adapt_skin()
-                rebuild()
+            disps = self.displacements(positions)
+            if max(disps) > half:
+                due = self._due(disps, half)
+                self._adapt_skin(due)
+                rebuild(due)
             return
         # sparse checks: every step since the last check must have kept within skin/2
-        worst = float(self.dmax2) ** 0.5 if self.dmax2 is not None else 0.0
-        speed = float(self.vmax2) ** 0.5 if self.vmax2 is not None else 0.0
+        worsts = (self.dmax2.sqrt().tolist() if self.dmax2 is not None else [0.0])
+        speeds = (self.vmax2.sqrt().tolist() if self.vmax2 is not None else [0.0])
         self.dmax2 = self.vmax2 = None
-        disp = self.displacement(positions)
+        disps = self.displacements(positions)
+        worst, speed, disp = max(worsts), max(speeds), max(disps)
         if not (speed <= max_motion and worst == worst and disp == disp):
             diverged(speed if speed == speed else None)
         if max(worst, disp) > half:
@@ -609,10 +713,15 @@ class VerletList:
                 f"positions between two checks (check_every = {self.check_every}): pairs may "
                 "have been missed; use a larger skin or a smaller check_every")
         self.speed = speed
-        if disp + SPEED_MARGIN * speed > half:  # the next step might leave the skin
-            self._adapt_skin()
-            rebuild()
-            disp = 0.0
+        if len(speeds) != len(disps):  # no motion kept since the build: one 0 for all
+            speeds = speeds * len(disps)
+        reach = [d + SPEED_MARGIN * v for d, v in zip(disps, speeds, strict=True)]
+        if max(reach) > half:  # the next step might leave the skin
+            due = self._due(reach, half)
+            self._adapt_skin(due)
+            rebuild(due)
+            disp = 0.0 if due is None else max(
+                [d for b, d in enumerate(disps) if b not in due], default=0.0)
         self.next_check = self._safe_steps(disp)
 
     def _safe_steps(self, disp: float) -> int:
@@ -625,8 +734,11 @@ class VerletList:
         room = (0.5 * self.skin - disp) / (SPEED_MARGIN * self.speed)
         return max(1, min(self.check_every, int(room)))
 
-    def bookkeeping(self) -> dict[str, int]:
-        """What a checkpoint needs to rebuild the same table shape."""
+    def bookkeeping(self) -> dict[str, object]:
+        """What a checkpoint needs to rebuild the same table shape and continue the
+        policy: the capacity, the build counts, each replica's list age and the skin's
+        window."""
         return {"capacity": int(self.capacity), "n_builds": int(self.n_builds),
-                "n_grows": int(self.n_grows), "age": int(self.age),
+                "n_grows": int(self.n_grows), "age": [int(a) for a in self.age],
+                "replica_builds": int(self.n_replica_builds),
                 "skin_window": [int(v) for v in self.window]}

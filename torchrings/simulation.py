@@ -23,10 +23,24 @@ from .forces import (
 )
 from .integrate import compiled_step, fused_step
 from .kernels import EAGER_BLOCK, step_constants, table_pair_energies
-from .neighbors import SKIN_RANGE, SPEED_MARGIN, VerletList  # noqa: F401  (SPEED_MARGIN: was here)
+from .neighbors import (  # noqa: F401  (SPEED_MARGIN: was here)
+    SKIN_RANGE,
+    SPEED_MARGIN,
+    VerletList,
+    neighbor_pairs,
+)
 from .params import ModelParams
 from .state import RingState
-from .step_table import StepPairs, compiled_step_pairs, mark_levels_dynamic, step_pairs
+from .step_table import (
+    StepPairs,
+    choose_capacity,
+    compiled_step_pairs,
+    layout,
+    mark_levels_dynamic,
+    merge_counts,
+    splice_replicas,
+    step_pairs,
+)
 
 #: Default Verlet skin (sigma units): a tradeoff of list width against rebuild rate.
 #: Measured (benchmarks/RESULTS.md, 10^4 rings, dense, Lambda = 10): the fastest particles
@@ -104,8 +118,10 @@ class Simulation:
     A run is a pure function of (parameters, seed, initial state): the rotational
     noise of replica b comes from its own ``torch.Generator`` seeded with ``seed + b``
     (or ``seed[b]`` for a list), so a batched replica equals the same system run alone
-    (its noise bit for bit; its positions to rounding, as a batch rebuilds its table when
-    any replica needs it).
+    (its noise bit for bit; its positions to rounding: the table's capacity, which
+    orders a row's sums, is the batch's). Each replica's Verlet list is rebuilt when one
+    of its own particles has moved ``skin/2`` (with the replicas that are close to it:
+    :data:`~torchrings.neighbors.REBUILD_ALONG`); the others keep their rows.
 
     Args:
         params: one :class:`ModelParams`, or one per replica (they may differ only in
@@ -226,12 +242,23 @@ class Simulation:
         return _table_energy_terms(s.positions, table, self.coeffs, s.types, s.system,
                                    lambda: self.pairs)
 
-    def rebuild_neighbors(self, at: torch.Tensor | None = None) -> None:
+    def rebuild_neighbors(self, at: torch.Tensor | None = None,
+                          replicas: list[int] | None = None) -> None:
         """Rebuild the Verlet list now (also done automatically when needed), from the
-        current positions or from ``at`` (a checkpoint's list positions)."""
+        current positions or from ``at`` (a checkpoint's list positions, one set per
+        replica). ``replicas``: rebuild only these replicas' rows (ascending), keeping the
+        others' (:func:`~torchrings.step_table.splice_replicas`); the whole table is
+        built where that cannot be (no table yet, a new skin or layout) and where the
+        build is compiled torch (``compile=True`` off the CPU's C build: a part of
+        another size would compile its passes again)."""
         s = self.state
         x = s.positions if at is None else at.to(s.device, s.dtype)
         nl = self.nlist
+        if (replicas is not None and self.step_pairs is not None
+                and self.step_pairs.counts is not None and nl.skin == self._table_skin
+                and (not self.compiled or native.build_active(x))
+                and self._rebuild_part(x, replicas)):
+            return
         self.step_pairs = self._pairs = None  # free the old tables before the build
         if nl.skin != self._table_skin:  # the adaptive skin moved: capacities afresh
             self._step_capacity, self._table_skin = None, nl.skin
@@ -242,7 +269,7 @@ class Simulation:
         # table bit for bit either way
         if self.compiled or native.build_active(x):
             sp = compiled_step_pairs(x, s.system, s.n_systems, s.types, nl.radius,
-                                     same_ring, self._step_capacity, nl.placement_margin,
+                                     same_ring, self._step_capacity,
                                      compile_runs=self.compiled)
         if sp is not None:
             nl.mark_built(x, s.system, s.n_systems)
@@ -250,16 +277,57 @@ class Simulation:
             nl.build(x, s.system, s.n_systems)
             sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles,
                             s.n_per_ring, s.types, same_ring, self._step_capacity)
+        self._use_table(sp)
+
+    def _use_table(self, sp: StepPairs) -> None:
         if self.compiled:  # the compiled step: one compile for all overflow shapes
             mark_levels_dynamic(sp)
         self.step_pairs = sp
-        self._step_capacity = self.step_pairs.capacity
+        self._step_capacity = sp.capacity
         self._pairs = None
+
+    def _rebuild_part(self, x: torch.Tensor, replicas: list[int]) -> bool:
+        """Rebuild the rows of ``replicas`` alone at ``x`` and splice them into the
+        table (:func:`~torchrings.step_table.splice_replicas`); False (nothing changed)
+        when the merged counts ask for a new layout, which the whole build then makes."""
+        s, nl, old = self.state, self.nlist, self.step_pairs
+        B, N = s.n_systems, s.rings_per_system
+        rep = torch.tensor(replicas, dtype=torch.int64, device=s.device)
+        sub_x = x.view(B, N, *x.shape[1:]).index_select(0, rep).reshape(-1, *x.shape[1:])
+        sub_types = s.types.view(B, N).index_select(0, rep).reshape(-1)
+        sub_system = torch.arange(len(replicas), device=s.device).repeat_interleave(N)
+        merged: list[torch.Tensor] = []
+
+        def choose(counts: torch.Tensor) -> tuple[int, ...]:
+            merged.append(merge_counts(old.counts, counts, rep))
+            return choose_capacity(merged[0], old.capacity)
+
+        same_ring = same_ring_range(self.params) + nl.skin
+        part = None
+        if self.compiled or native.build_active(sub_x):
+            part = compiled_step_pairs(sub_x, sub_system, len(replicas), sub_types,
+                                       nl.radius, same_ring, None,
+                                       compile_runs=self.compiled, choose=choose)
+        if part is None:  # too dense for the one-word runs: the eager search of the part
+            i, j, d2, group = neighbor_pairs(sub_x.reshape(-1, 2), nl.radius,
+                                             ring_size=s.n_per_ring, replicas=len(replicas))
+            merged.clear()
+            part = step_pairs(i, j, d2, group, sub_x.shape[0] * s.n_per_ring, s.n_per_ring,
+                              sub_types, same_ring, None, choose=choose)
+        if layout(part.capacity) != layout(old.capacity):
+            return False
+        self.step_pairs = self._pairs = None
+        self._use_table(splice_replicas(old, part, rep, merged[0]))
+        nl.mark_built(x, s.system, B, replicas=replicas)
+        return True
 
     def _maybe_rebuild(self) -> None:
         """The Verlet list's rebuild policy (:meth:`VerletList.update`), before a step."""
-        self.nlist.update(self.state.positions, self.rebuild_neighbors, self._max_motion,
+        self.nlist.update(self.state.positions, self._rebuild_due, self._max_motion,
                           self._diverged, stale=self.step_pairs is None)
+
+    def _rebuild_due(self, replicas: list[int] | None) -> None:
+        self.rebuild_neighbors(replicas=replicas)
 
     # ------------------------------------------------------------------ stepping
     def _noise(self) -> torch.Tensor:
@@ -287,10 +355,10 @@ class Simulation:
                                      sp, self._lam_rows, self._v0, self._noise_r, self._k)
         # check_every 1: the rebuild check reads d2 anyway (one sync per step); else
         # device-side maxima over the interval, no sync here
-        disp = nl.record(s.positions, x, d2)
+        disp = nl.record(s.positions, x, nl.replica_d2(d2))
         self.state = replace(s, positions=x, theta=theta, step=s.step + 1)
-        if disp is not None and not disp <= 0.5 * nl.skin + self._max_motion:
-            self._diverged(disp - 0.5 * nl.skin)
+        if disp is not None and not max(disp) <= 0.5 * nl.skin + self._max_motion:
+            self._diverged(max(disp) - 0.5 * nl.skin)
 
     @property
     def _max_motion(self) -> float:
@@ -318,7 +386,7 @@ class Simulation:
         if not bool(torch.isfinite(s.positions).all() & torch.isfinite(s.theta).all()):
             self._diverged(None)
         if self.check_every > 1 and self.nlist.vmax2 is not None:
-            v = float(self.nlist.vmax2) ** 0.5
+            v = float(self.nlist.vmax2.max()) ** 0.5
             if not v <= self._max_motion:
                 self._diverged(v)
 
@@ -361,7 +429,7 @@ class Simulation:
                            "step_table": STEP_TABLE_VERSION,
                            **nl.bookkeeping()},
             "list_positions": nl.reference.detach().cpu().clone() if listed else None,
-            "interval_max": [None if v is None else float(v) for v in (nl.dmax2, nl.vmax2)],
+            "interval_max": [None if v is None else v.tolist() for v in (nl.dmax2, nl.vmax2)],
             "since_check": nl.since_check,
             "next_check": nl.next_check,
             "speed": nl.speed,
@@ -407,13 +475,16 @@ class Simulation:
             # is the uninterrupted run's bit for bit, and right for an edited state too)
             x = self.state.positions
             dx = x - nl.reference
-            nl.disp2, nl.disp_for = (dx * dx).sum(-1).max(), x
+            nl.disp2, nl.disp_for = nl.replica_d2((dx * dx).sum(-1)), x
             dev, dt = self.state.device, self.state.dtype
             dmax, vmax = d.get("interval_max", [None, None])
-            nl.dmax2 = None if dmax is None else torch.tensor(dmax, device=dev, dtype=dt)
-            nl.vmax2 = None if vmax is None else torch.tensor(vmax, device=dev, dtype=dt)
+            nl.dmax2, nl.vmax2 = (None if v is None else torch.tensor(
+                v, device=dev, dtype=dt).reshape(-1).expand(self.state.n_systems).clone()
+                for v in (dmax, vmax))  # older checkpoints: one value for all replicas
         nl.n_builds = int(nb["n_builds"])
         nl.n_grows = int(nb["n_grows"])
-        nl.age = int(nb.get("age", 0))
+        nl.age = nb.get("age", 0)  # older checkpoints: one age for all replicas
+        nl.n_replica_builds = int(nb.get("replica_builds",
+                                         nl.n_builds * self.state.n_systems))
         window = [int(v) for v in nb.get("skin_window", [])]
         nl.window = window + [0] * (4 - len(window))  # older checkpoints: fewer fields

@@ -57,7 +57,6 @@ from .forces import PairData
 from .neighbors import (
     CELLS_PER_CUTOFF,
     cell_runs,
-    replica_offsets,
     ring_of,
     stencil_runs,
     take,
@@ -123,12 +122,15 @@ class StepPairs:
         levels: the overflow levels (one or two).
         capacity: ``(K0, K1, Q1)`` or ``(K0, K1, Q1, K2, Q2)``.
         blocks: the eager step's per-block arrays (:meth:`prepare_eager`), or None.
+        counts: ``(P,)`` neighbours of each particle (what the capacity was chosen
+            from; :func:`splice_replicas` merges them), or None.
     """
 
     main: torch.Tensor
     levels: tuple[OverflowLevel, ...]
     capacity: tuple[int, ...]
     blocks: list | None = None
+    counts: torch.Tensor | None = None
 
     def tensors(self) -> tuple[torch.Tensor, ...]:
         """``(main, table1, rows1, slot1[, table2, rows2, slot2])``: the form the compiled
@@ -277,12 +279,95 @@ def overflow_columns(counts: torch.Tensor, start: int, Q: int
     return torch.cat([rows, rows.new_full((Q - q,), P)]), slot
 
 
+def layout(capacity: tuple[int, ...]) -> tuple[int, ...]:
+    """What of ``capacity`` decides which slots of a particle sit where: ``K0`` and the
+    widths of every overflow level but the last (:func:`choose_capacity` keeps them while
+    the layout stays; the last width and every ``Q`` only grow)."""
+    return (capacity[0], *(K for _, K, _ in level_shapes(capacity)[:-1]))
+
+
+def merge_counts(counts: torch.Tensor, part: torch.Tensor, replicas: torch.Tensor
+                 ) -> torch.Tensor:
+    """A batch's per-particle ``counts`` ``(B m,)`` with those of ``replicas`` (int64
+    ``(S,)``, ascending) replaced by ``part`` ``(S m,)``, the counts of a build of those
+    replicas alone."""
+    S = replicas.shape[0]
+    m = part.shape[0] // S
+    full = counts.clone().view(-1, m)
+    full.index_copy_(0, replicas, part.view(S, m).to(full.dtype))
+    return full.view(-1)
+
+
+def splice_replicas(old: StepPairs, part: StepPairs, replicas: torch.Tensor,
+                    counts: torch.Tensor) -> StepPairs:
+    """The batch's :class:`StepPairs` with the rows of ``replicas`` (int64 ``(S,)``,
+    ascending) taken from ``part``, a build of those replicas alone (their particles
+    ``0 .. S m - 1`` in the same order), and every other row from ``old``.
+
+    ``part`` was built with the capacity chosen from the merged ``counts``
+    (:func:`merge_counts`), whose :func:`layout` is ``old``'s; the last level of ``old``
+    may be narrower (its extra slots are sentinels). Since each replica's cells are its
+    own (:func:`torchrings.neighbors.cell_ids`), the result is the table a build of the
+    whole batch at these positions gives, bit for bit (tested): gathers and copies only,
+    O(P), with no search."""
+    P = old.main.shape[1]
+    S = replicas.shape[0]
+    m = part.main.shape[1] // S
+    device = old.main.device
+    capacity = part.capacity
+    if layout(capacity) != layout(old.capacity) or len(part.levels) != len(old.levels):
+        raise ValueError(f"splice_replicas: the part's layout {layout(capacity)} is not the "
+                         f"batch's {layout(old.capacity)}")
+    # a part's index k is particle k % m of replica replicas[k // m]: each column holds
+    # one replica's particles (or the part's sentinel S m, which becomes P)
+    first = ((replicas - torch.arange(S, device=device)) * m).to(torch.int32)
+
+    def moved(pk: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        return torch.where(pk == S * m, P, pk + shift)
+
+    pieces, at, s0 = [], 0, 0
+    reps = replicas.tolist()
+    for s1 in range(1, S + 1):  # runs of consecutive replicas: one slice each
+        if s1 < S and reps[s1] == reps[s1 - 1] + 1:
+            continue
+        a, b = reps[s0] * m, (reps[s1 - 1] + 1) * m
+        pieces += [old.main[:, at:a],
+                   moved(part.main[:, s0 * m:s1 * m], first[s0:s1].repeat_interleave(m))]
+        at, s0 = b, s1
+    main = torch.cat(pieces + [old.main[:, at:]], 1)
+    member = torch.full((P // m + 1,), -1, dtype=torch.int64, device=device)
+    member[replicas] = torch.arange(S, device=device)
+    levels = []
+    for (start, K, Q), mine, theirs in zip(level_shapes(capacity), old.levels, part.levels,
+                                           strict=True):
+        rows, slot = overflow_columns(counts, start, Q)
+        kept = mine.table
+        if kept.shape[0] < K:  # the last level grew: its new slots are sentinels
+            kept = torch.cat([kept, kept.new_full((K - kept.shape[0], kept.shape[1]), P)])
+        q_old, q_part = kept.shape[1], theirs.table.shape[1]
+        owner = torch.div(theirs.rows.clamp(max=S * m - 1), m, rounding_mode="floor")
+        both = torch.cat([kept, moved(theirs.table, first.index_select(0, owner)),
+                          kept.new_full((K, 1), P)], 1)
+        row = rows.clamp(max=P - 1)
+        block = torch.div(row, m, rounding_mode="floor")
+        s_of = member.index_select(0, block)
+        local = s_of.clamp(min=0) * m + row - block * m
+        src = torch.where(s_of >= 0, q_old + theirs.slot.index_select(0, local),
+                          mine.slot.index_select(0, row))
+        src = torch.where(rows < P, src, q_old + q_part)
+        levels.append(OverflowLevel(both.index_select(1, src), rows, slot))
+    return StepPairs(main, tuple(levels), capacity, counts=counts)
+
+
 def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.Tensor,
                P: int, n: int, types: torch.Tensor, same_ring_radius: float,
-               capacity: tuple[int, ...] | None, adapt: bool = True) -> StepPairs:
+               capacity: tuple[int, ...] | None, adapt: bool = True,
+               choose: Callable[[torch.Tensor], tuple[int, ...]] | None = None) -> StepPairs:
     """Build :class:`StepPairs` from a Verlet list's compact pairs (see
     :func:`torchrings.neighbors.neighbor_pairs`) of rings of ``n`` particles, with at
-    least ``capacity`` (see :func:`choose_capacity`; ``adapt=False`` keeps its layout)."""
+    least ``capacity`` (see :func:`choose_capacity`; ``adapt=False`` keeps its layout).
+    ``choose``: the capacity from the per-particle counts instead (a part of a batch:
+    :func:`splice_replicas`)."""
     device = i.device
     rings = ring_of(P, n, device)
     ring_j = rings.index_select(0, j)
@@ -296,7 +381,8 @@ def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.
     rank = torch.arange(group.shape[0], device=device) - (
         torch.cumsum(per, 0) - per).index_select(0, group)
     counts = torch.bincount(i, minlength=P)
-    capacity = choose_capacity(counts, capacity, adapt=adapt)
+    capacity = (choose_capacity(counts, capacity, adapt=adapt) if choose is None
+                else choose(counts))
     if P >= 1 << INDEX_BITS:
         raise ValueError(f"{P} particles: the step table packs indices below 2**{INDEX_BITS}")
     packed = j.to(torch.int32) | (code.to(torch.int32) << INDEX_BITS)
@@ -315,7 +401,7 @@ def step_pairs(i: torch.Tensor, j: torch.Tensor, d2: torch.Tensor, group: torch.
                 0, i.index_select(0, sel))
             table.view(-1).index_put_((flat,), packed.index_select(0, sel))
         levels.append(OverflowLevel(table, rows, slot))
-    return StepPairs(main_t, tuple(levels), capacity)
+    return StepPairs(main_t, tuple(levels), capacity, counts=counts)
 
 
 # ---------------------------------------------------------------------- the compiled build
@@ -510,24 +596,26 @@ def run_length(length: torch.Tensor) -> int | None:
 
 def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems: int,
                         types: torch.Tensor, radius: float, same_ring_radius: float,
-                        capacity: tuple[int, ...] | None, margin: float,
-                        adapt: bool = True, compile_runs: bool = True) -> StepPairs | None:
-    """:class:`StepPairs` of ``(R, n, 2)`` positions, equal to
-    ``step_pairs(*neighbor_pairs(...))`` (replicas placed ``margin`` apart; ``adapt`` as
-    there), or None when the packing is too dense for one word per run (the caller then
-    builds eagerly). The cell sort, the stencil runs and the count and fill passes run
-    in C where :func:`torchrings.native.build_active` (the eager step uses this build
-    only then, with ``compile_runs=False``: nothing compiled)."""
+                        capacity: tuple[int, ...] | None, adapt: bool = True,
+                        compile_runs: bool = True,
+                        choose: Callable[[torch.Tensor], tuple[int, ...]] | None = None
+                        ) -> StepPairs | None:
+    """:class:`StepPairs` of ``(R, n, 2)`` positions of ``n_systems`` equal replicas
+    (each gridded alone: :func:`torchrings.neighbors.cell_ids`), equal to
+    ``step_pairs(*neighbor_pairs(...))`` (``adapt`` and ``choose`` as there), or None
+    when the packing is too dense for one word per run (the caller then builds
+    eagerly). The cell sort, the stencil runs and the count and fill passes run in C
+    where :func:`torchrings.native.build_active` (the eager step uses this build only
+    then, with ``compile_runs=False``: nothing compiled)."""
     R, n, _ = positions.shape
     P = R * n
     if P >= 1 << INDEX_BITS:
         raise ValueError(f"{P} particles: the step table packs indices below 2**{INDEX_BITS}")
     pts = positions.detach()
-    if n_systems > 1:
-        pts = pts + replica_offsets(pts, system, n_systems, margin)[:, None, :]
     # not finite: check_finite's error, raised by the grid's extent check (cell_ids)
     order, sx, sy, start, length = cell_runs(pts.reshape(P, 2), radius,
-                                             _compiled_runs if compile_runs else stencil_runs)
+                                             _compiled_runs if compile_runs else stencil_runs,
+                                             replicas=n_systems)
     L = run_length(length)
     if L is None:
         return None
@@ -542,7 +630,8 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
     else:
         words, counts = _compiled("count", _count_pass)(sx, sy, tagged, first, start,
                                                         length, n, cut2, same2, L)
-    capacity = choose_capacity(counts, capacity, adapt=adapt)
+    capacity = (choose_capacity(counts, capacity, adapt=adapt) if choose is None
+                else choose(counts))
     shapes = level_shapes(capacity)
     columns = [overflow_columns(counts, first_slot, Q) for first_slot, _, Q in shapes]
     if in_c:
@@ -565,7 +654,7 @@ def compiled_step_pairs(positions: torch.Tensor, system: torch.Tensor, n_systems
             tables.append(fill(words, tagged, first, start, inverse, cols, ranks, n))
     levels = [OverflowLevel(table, rows, slot)
               for table, (rows, slot) in zip(tables, columns, strict=True)]
-    return StepPairs(main, tuple(levels), capacity)
+    return StepPairs(main, tuple(levels), capacity, counts=counts)
 
 
 def _maybe_dynamic(t: torch.Tensor, dim: int) -> None:

@@ -76,13 +76,12 @@ one = s.replica(0)
 
 
 def batch():
-    return compiled_step_pairs(s.positions, s.system, B, s.types, nl.radius, same, None,
-                               nl.placement_margin)
+    return compiled_step_pairs(s.positions, s.system, B, s.types, nl.radius, same, None)
 
 
 def replica():
     return compiled_step_pairs(one.positions, one.system, 1, one.types, nl.radius, same,
-                               None, nl.placement_margin)
+                               None)
 
 
 for f in (batch, replica, batch, replica):  # compile both shapes

@@ -72,7 +72,6 @@ ms, _ = T(
         nl.radius,
         same_ring,
         sim._step_capacity,
-        nl.placement_margin,
     )
 )
 print(f"compiled_step_pairs total {ms:.2f} ms")

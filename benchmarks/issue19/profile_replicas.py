@@ -24,7 +24,7 @@ def main() -> None:
         P = x.shape[0] * x.shape[1]
         pts = x.detach()
         if s.n_systems > 1:
-            offsets = nb.replica_offsets(pts, s.system, s.n_systems, nl.placement_margin)
+            offsets = nb.replica_offsets(pts, s.system, s.n_systems, 4.0 * nl.radius)
             pts = pts + offsets[:, None, :]
         pts = pts.reshape(P, 2)
         sorted_cells = nb.cell_sort(pts, nl.radius)
