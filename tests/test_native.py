@@ -517,3 +517,24 @@ def test_a_particle_far_away_is_a_clear_error_in_both_builds(far):
     s.positions[3, :, 0] += 3e9
     with pytest.raises(ValueError, match="int32 cell ids"):
         tr.Simulation(p, s, seed=1).run(2)
+
+
+def test_c_overflow_columns_equal_the_torch_ones():
+    """The C :func:`native.overflow_columns` gives the torch rows and slots, on random
+    counts with a full level, an empty one and one of exactly Q particles; more than Q
+    is refused."""
+    from torchrings.step_table import overflow_columns
+
+    if not native.load():
+        pytest.skip("native loops unavailable")
+    counts = torch.randint(0, 20, (5000,), generator=torch.Generator().manual_seed(3))
+    for start in (0, 11, 19, 25):
+        q = int((counts > start).sum())
+        for Q in (q, q + 16):
+            got = native.overflow_columns(counts, start, Q)
+            with native.disabled():
+                want = overflow_columns(counts, start, Q)
+            assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
+        if q:
+            with pytest.raises(ValueError, match="more than Q"):
+                native.overflow_columns(counts, start, q - 1)

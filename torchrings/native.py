@@ -668,6 +668,80 @@ void ring_components(const int64_t* table, int64_t R, int64_t W, const uint8_t* 
   /* no active tree passes through an inactive ring: one pass writes both */
   for (int64_t i = 0; i < R; ++i) labels[i] = active[i] ? root_of(labels, i) : -1;
 }
+
+/* ---- the overflow levels' columns and the per-replica splice (step_table) ---- */
+int64_t overflow_columns(const int64_t* counts, int64_t P, int64_t start, int64_t Q,
+                         int64_t* rows, int64_t* slot) {
+  /* step_table.overflow_columns: the particles with more than `start` neighbours in
+     ascending order, padded with P to Q; each particle's column (Q: none). Returns how
+     many there are (-1, nothing written past Q, when more than Q) */
+  int64_t q = 0;
+  for (int64_t p = 0; p < P; ++p) {
+    if (counts[p] > start) {
+      if (q >= Q) return -1;
+      rows[q] = p;
+      slot[p] = q++;
+    } else {
+      slot[p] = Q;
+    }
+  }
+  for (int64_t c = q; c < Q; ++c) rows[c] = P;
+  return q;
+}
+
+void splice_main(const int32_t* old, const int32_t* part, int64_t K0, int64_t P,
+                 int64_t m, const int64_t* owner, int64_t threads, int32_t* out) {
+  /* step_table.splice_replicas' main table (K0, P): replica b's columns from the part
+     (block owner[b] >= 0 of it, (K0, S m), its indices shifted to b's, its sentinel
+     S m to P) or from the old table (owner[b] < 0) */
+  const int64_t B = P / m;
+  int64_t S = 0;
+  for (int64_t b = 0; b < B; ++b) S += owner[b] >= 0;
+  const int64_t Ps = S * m;
+  _Pragma("omp parallel for if (threads > 1) num_threads(threads) schedule(static)")
+  for (int64_t kb = 0; kb < K0 * B; ++kb) {
+    const int64_t k = kb / B, b = kb % B, s = owner[b];
+    int32_t* dst = out + k * P + b * m;
+    if (s < 0) {
+      const int32_t* src = old + k * P + b * m;
+      for (int64_t i = 0; i < m; ++i) dst[i] = src[i];
+    } else {
+      const int32_t* src = part + k * Ps + s * m;
+      const int32_t shift = (int32_t)((b - s) * m), none = (int32_t)Ps;
+      for (int64_t i = 0; i < m; ++i)
+        dst[i] = src[i] == none ? (int32_t)P : src[i] + shift;
+    }
+  }
+}
+
+void splice_level(const int32_t* old, int64_t q_old, const int64_t* old_slot,
+                  const int32_t* part, int64_t q_part, const int64_t* part_slot,
+                  int64_t K, int64_t K_old, const int64_t* rows, int64_t Q, int64_t P,
+                  int64_t m, const int64_t* owner, int32_t* out) {
+  /* step_table.splice_replicas' level table (K, Q): the column of particle rows[c]
+     from the part (its replica's owner >= 0: the part's column of the particle, its
+     indices shifted, the part's sentinel to P) or from the old level (its first K_old
+     rows; the others, and padding columns, sentinels) */
+  int64_t S = 0;
+  for (int64_t b = 0; b < P / m; ++b) S += owner[b] >= 0;
+  const int32_t none = (int32_t)(S * m);
+  for (int64_t c = 0; c < Q; ++c) {
+    const int64_t p = rows[c];
+    const int64_t b = p < P ? p / m : 0, s = p < P ? owner[b] : -1;
+    if (p < P && s >= 0) {
+      const int64_t col = part_slot[s * m + p % m];
+      const int32_t shift = (int32_t)((b - s) * m);
+      for (int64_t k = 0; k < K; ++k) {
+        const int32_t v = part[k * q_part + col];
+        out[k * Q + c] = v == none ? (int32_t)P : v + shift;
+      }
+    } else {
+      const int64_t col = p < P ? old_slot[p] : q_old;
+      for (int64_t k = 0; k < K; ++k)
+        out[k * Q + c] = (col < q_old && k < K_old) ? old[k * q_old + col] : (int32_t)P;
+    }
+  }
+}
 """
 
 #: Compiler flags: AVX2 (no ``-march=native``, so that a cache folder shared by the
@@ -687,7 +761,7 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
 #: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
 #: (with a warning) until the C has the term too and this line the new value: so a new
 #: pair term is never silently left out of the step.
-MIRRORED = "c5a9c47558ecea63:52d0bd90a86e5172:d76061b33fae00f8"
+MIRRORED = "c5a9c47558ecea63:f1429b4c98f32258:d76061b33fae00f8"
 
 #: The float32 count pass: ``"runs"`` (one particle at a time, the candidates of each of
 #: its stencil runs 8 a vector: contiguous loads, no gathers; ``benchmarks/RESULTS.md``,
@@ -784,6 +858,13 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
         getattr(lib, name).argtypes = [vp] * 2 + [i64] * 5 + [vp] * 7
         getattr(lib, name).restype = i64
     lib.ring_components.restype = None
+    lib.overflow_columns.argtypes = [vp, i64, i64, i64, vp, vp]
+    lib.overflow_columns.restype = i64
+    lib.splice_main.argtypes = [vp, vp, i64, i64, i64, vp, i64, vp]
+    lib.splice_main.restype = None
+    lib.splice_level.argtypes = [vp, i64, vp, vp, i64, vp, i64, i64, vp, i64, i64, i64, vp,
+                                 vp]
+    lib.splice_level.restype = None
     return lib
 
 
@@ -1008,6 +1089,13 @@ def build_active(x: torch.Tensor) -> bool:
             and x.dtype in (torch.float32, torch.float64))
 
 
+def index_active(t: torch.Tensor) -> bool:
+    """Whether the table's integer passes on tensors like ``t`` (:func:`overflow_columns`,
+    the per-replica splice) run in C: loaded, enabled, CPU (the same integers as the
+    torch code)."""
+    return _enabled and _loaded and t.device.type == "cpu"
+
+
 def _ptr(t: torch.Tensor, dtype: torch.dtype, name: str, op: str = "native table build"
          ) -> int:
     """``t``'s data pointer, after checking what the C reads it as."""
@@ -1196,6 +1284,64 @@ def table_fill(words: torch.Tensor, start: torch.Tensor, tagged: torch.Tensor,
                         _ptr(tagged, i32, "tagged"), _ptr(first, i32, "first"), P, n, K0,
                         *level_args)
     return main, tables
+
+
+def overflow_columns(counts: torch.Tensor, start: int, Q: int
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`torchrings.step_table.overflow_columns` in C (one pass over the counts)."""
+    P = counts.shape[0]
+    rows = torch.empty(Q, dtype=torch.int64)
+    slot = _buffer((P,), torch.int64)
+    q = _kernel("overflow_columns").overflow_columns(
+        _ptr(counts, torch.int64, "counts", "overflow columns"), P, int(start), int(Q),
+        rows.data_ptr(), slot.data_ptr())
+    if q < 0:
+        raise ValueError(f"overflow columns: more than Q = {Q} particles have more than "
+                         f"{start} neighbours")
+    return rows, slot
+
+
+def _owners(replicas: torch.Tensor, B: int) -> torch.Tensor:
+    owner = torch.full((B,), -1, dtype=torch.int64)
+    owner[replicas.cpu()] = torch.arange(replicas.shape[0])
+    return owner
+
+
+def splice_main(old: torch.Tensor, part: torch.Tensor, replicas: torch.Tensor
+                ) -> torch.Tensor:
+    """The main table of :func:`torchrings.step_table.splice_replicas`, in C: the
+    columns of ``replicas`` (ascending) from ``part``, shifted, the others from ``old``."""
+    K0, P = old.shape
+    m = part.shape[1] // replicas.shape[0]
+    if part.shape[0] != K0:
+        raise ValueError(f"splice: the part's main table has {part.shape[0]} rows, not {K0}")
+    out = _buffer((K0, P), torch.int32)
+    owner = _owners(replicas, P // m)
+    i32 = torch.int32
+    _kernel("splice_main").splice_main(_ptr(old, i32, "old", "splice"),
+                                       _ptr(part, i32, "part", "splice"), K0, P, m,
+                                       owner.data_ptr(), torch.get_num_threads(),
+                                       out.data_ptr())
+    return out
+
+
+def splice_level(old: torch.Tensor, old_slot: torch.Tensor, part: torch.Tensor,
+                 part_slot: torch.Tensor, rows: torch.Tensor, K: int, P: int,
+                 replicas: torch.Tensor) -> torch.Tensor:
+    """One overflow level of :func:`torchrings.step_table.splice_replicas`, in C: the
+    ``(K, Q)`` table of the columns ``rows`` (from ``overflow_columns`` of the merged
+    counts), each from the part or the old level."""
+    m = part_slot.shape[0] // replicas.shape[0]
+    Q = rows.shape[0]
+    out = torch.empty((K, Q), dtype=torch.int32)
+    owner = _owners(replicas, P // m)
+    i32, i64 = torch.int32, torch.int64
+    _kernel("splice_level").splice_level(
+        _ptr(old, i32, "old level", "splice"), old.shape[1],
+        _ptr(old_slot, i64, "old slot", "splice"), _ptr(part, i32, "part level", "splice"),
+        part.shape[1], _ptr(part_slot, i64, "part slot", "splice"), K, old.shape[0],
+        _ptr(rows, i64, "rows", "splice"), Q, P, m, owner.data_ptr(), out.data_ptr())
+    return out
 
 
 # ---------------------------------------------------------------------- the records

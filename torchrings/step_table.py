@@ -272,6 +272,8 @@ def overflow_columns(counts: torch.Tensor, start: int, Q: int
     ``start`` neighbours in ascending order, padded with the sentinel ``P`` to ``Q``
     columns, and each particle's column (``Q`` = none)."""
     P = counts.shape[0]
+    if native.index_active(counts) and counts.dtype == torch.int64:  # one pass, in C
+        return native.overflow_columns(counts.contiguous(), start, Q)
     rows = (counts > start).nonzero().squeeze(1)
     q = rows.shape[0]
     slot = torch.full((P,), Q, dtype=torch.int64, device=counts.device)
@@ -318,6 +320,17 @@ def splice_replicas(old: StepPairs, part: StepPairs, replicas: torch.Tensor,
     if layout(capacity) != layout(old.capacity) or len(part.levels) != len(old.levels):
         raise ValueError(f"splice_replicas: the part's layout {layout(capacity)} is not the "
                          f"batch's {layout(old.capacity)}")
+    if native.index_active(old.main):  # one pass over each table, in C
+        main = native.splice_main(old.main, part.main.contiguous(), replicas)
+        levels = []
+        for (start, K, Q), mine, theirs in zip(level_shapes(capacity), old.levels,
+                                               part.levels, strict=True):
+            rows, slot = overflow_columns(counts, start, Q)
+            table = native.splice_level(mine.table.contiguous(), mine.slot,
+                                        theirs.table.contiguous(), theirs.slot, rows, K, P,
+                                        replicas)
+            levels.append(OverflowLevel(table, rows, slot))
+        return StepPairs(main, tuple(levels), capacity, counts=counts)
     # a part's index k is particle k % m of replica replicas[k // m]: each column holds
     # one replica's particles (or the part's sentinel S m, which becomes P)
     first = ((replicas - torch.arange(S, device=device)) * m).to(torch.int32)
