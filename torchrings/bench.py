@@ -175,11 +175,11 @@ def run_config(cfg: dict[str, Any]) -> dict[str, Any]:
     build = {"n": 0, "s": 0.0}
     inner = sim.rebuild_neighbors
 
-    def timed_rebuild() -> None:
+    def timed_rebuild(**kw: Any) -> None:
         _sync(device)
         t0 = time.perf_counter()
         with torch.profiler.record_function("rebuild_neighbors"):
-            inner()
+            inner(**kw)
         _sync(device)
         build["n"] += 1
         build["s"] += time.perf_counter() - t0

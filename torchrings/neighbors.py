@@ -394,17 +394,24 @@ class VerletList:
     before some particle has moved more than ``skin / 2`` since then. ``capacity`` (the
     row width K of :attr:`table`) only grows, so that shapes change rarely.
 
+    With batched replicas each replica has its own list (its own list positions, age and
+    displacement; the replicas are gridded apart, :func:`cell_ids`): it is rebuilt when
+    one of *its* particles has moved ``skin/2``, together with the replicas that have
+    moved more than :data:`REBUILD_ALONG` of that, while the others keep theirs.
+
     The policy (:meth:`update`, called before each step, and :meth:`record`, after it):
-    with ``check_every = 1`` the displacement from the list positions (which the step
-    computes anyway) is read every step and the list rebuilt when it exceeds ``skin/2``.
+    with ``check_every = 1`` each replica's displacement from its list positions (which
+    the step computes anyway) is read every step and its list rebuilt when it exceeds
+    ``skin/2``.
     With ``check_every > 1`` (no host sync per step) the largest displacement and the
     largest per-step motion since the last check are kept on the device; the check
     after next is planned from the last seen speed (times :data:`SPEED_MARGIN`) so that
     no particle leaves ``skin/2`` unnoticed, and if one did anyway a ``RuntimeError`` is
     raised (never a silently missed pair).
 
-    The skin may adapt (``target_steps > 0``): every :data:`SKIN_WINDOW` lists (and at
-    least :data:`SKIN_WINDOW_STEPS` steps) the mean
+    The skin (one for all replicas) may adapt (``target_steps > 0``): every
+    :data:`SKIN_WINDOW` lists per replica (and at least :data:`SKIN_WINDOW_STEPS` steps
+    per replica) the mean
     number of steps a list lasted, ``T``, is compared with ``target_steps`` and the skin
     for the next lists becomes ``skin (target_steps / T)^(1/4)`` (rounded to
     :data:`SKIN_QUANTUM`, kept within ``skin_range``, changed only when it moves by more
@@ -422,21 +429,25 @@ class VerletList:
         capacity: current row width K (grown with ``growth`` headroom on overflow).
         growth: factor of headroom given when the capacity grows.
         check_every: steps between rebuild checks, at most (see above).
-        reference: the ``(R, n, 2)`` positions of the last build.
+        reference: the ``(R, n, 2)`` list positions (each replica's at its last build).
+        n_systems: replicas of the last build (equal contiguous blocks of rings).
         pair_i, pair_j, pair_d2, pair_group: the compact pair list of the last build
             (see :func:`neighbor_pairs`); ``counts`` the neighbours of each particle.
-        n_builds, n_grows: builds so far, capacity growths so far.
+        n_builds, n_replica_builds, n_grows: builds so far (each of some replicas or
+            all), replica lists built so far, capacity growths so far.
         since_check, next_check, speed: steps since the last check, steps from it to the
             next one, the largest per-step motion seen at the last check.
-        disp2, disp_for: the squared displacement of the positions ``disp_for`` from the
-            list positions (a 0-d tensor, from the step); ``disp`` its root as a float
-            (read each step with ``check_every = 1``).
-        dmax2, vmax2: ``check_every > 1``: the largest squared displacement and per-step
-            motion since the last check (0-d tensors on the device), or None.
+        disp2, disp_for: each replica's largest squared displacement of the positions
+            ``disp_for`` from its list positions (``(B,)``, from the step); ``disp``
+            their roots as floats (read each step with ``check_every = 1``).
+        dmax2, vmax2: ``check_every > 1``: each replica's largest squared displacement
+            and per-step motion since the last check (``(B,)`` on the device), or None.
         target_steps, skin_range: the adaptive skin's target list life in steps (0: the
             skin is fixed) and its bounds.
-        age: steps taken with the current list; window: ``[steps, lists, last,
-            changes]``: the steps and lists retired since the skin was last reconsidered,
+        steps, age: steps recorded; steps taken with each replica's current list (a
+            list; setting an int sets every replica's). window: ``[steps, lists, last,
+            changes]``: the replica lists' steps and number retired since the skin was
+            last reconsidered,
             the sign of its last move (0: none yet) and the number of changes so far.
     """
 

@@ -371,6 +371,8 @@ class Job:
             if progress is not None:
                 scalars["perf/steps_per_s"] = progress.current_rate(step)
             scalars["perf/neighbour_builds"] = sim.nlist.n_builds
+            if sim.state.n_systems > 1:  # per-replica rebuilds: the replica lists built
+                scalars["perf/replica_list_builds"] = sim.nlist.n_replica_builds
             self._tb("scalars", step, scalars)
             if progress is not None:
                 progress.update(step, means)

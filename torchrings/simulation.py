@@ -327,7 +327,10 @@ class Simulation:
                           self._diverged, stale=self.step_pairs is None)
 
     def _rebuild_due(self, replicas: list[int] | None) -> None:
-        self.rebuild_neighbors(replicas=replicas)
+        if replicas is None:
+            self.rebuild_neighbors()
+        else:
+            self.rebuild_neighbors(replicas=replicas)
 
     # ------------------------------------------------------------------ stepping
     def _noise(self) -> torch.Tensor:

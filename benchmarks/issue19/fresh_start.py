@@ -36,9 +36,9 @@ for name, pkg in packages:
     inner, t0 = sim.rebuild_neighbors, time.perf_counter()
     last = {"t": t0, "cap": None}
 
-    def logged(at=None, sim=sim, inner=inner, t0=t0, last=last, name=name):
+    def logged(at=None, replicas=None, sim=sim, inner=inner, t0=t0, last=last, name=name):
         a = time.perf_counter()
-        inner(at)
+        inner(at, replicas)
         b = time.perf_counter()
         cap = sim.step_pairs.capacity
         if b - a > 1.0 or a - last["t"] > 1.0 or cap != last["cap"]:
