@@ -25,7 +25,8 @@ from .kernels import StepConstants, step_force_planes
 def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
                reference: torch.Tensor, pairs: tuple[torch.Tensor, ...],
                lam_rows: torch.Tensor, v0: torch.Tensor, noise: torch.Tensor,
-               k: StepConstants) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+               k: StepConstants, replicas: int = 1
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step on the step table; returns ``(x_new, theta_new, d2)``.
 
     Args:
@@ -37,8 +38,8 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
             and ``sqrt(2 D_R dt)`` of each ring (its replica's).
         k: :func:`torchrings.kernels.step_constants`.
 
-    ``d2`` is the largest squared displacement of each ring's particles from
-    ``reference`` (``(R,)``; the Verlet list reduces it per replica), for the rebuild
+    ``d2`` is the largest squared displacement from ``reference`` of each of the
+    ``replicas`` (equal contiguous blocks of rings; ``(replicas,)``), for the rebuild
     check, computed here so that it costs no extra pass and no sync.
     """
     xx, yy, fx, fy = step_force_planes(x, pairs, lam_rows, k)
@@ -47,7 +48,7 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
     x_new = torch.stack([nx, ny], dim=-1)
     theta_new = theta + noise * xi
     d = x_new - reference
-    d2 = (d * d).sum(-1).amax(1)
+    d2 = (d * d).sum(-1).reshape(replicas, -1).amax(1)
     return x_new, theta_new, d2
 
 

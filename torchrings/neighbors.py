@@ -120,11 +120,13 @@ def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
     :func:`check_finite`'s error (they make the grid's extent NaN or inf, which the
     extent's check catches: no pass of its own)."""
     cell = float(radius) / CELLS_PER_CUTOFF
-    P = points.shape[0]
-    blocks = points.reshape(int(replicas), P // int(replicas), 2) if P else points[None]
-    lo = blocks.amin(dim=1, keepdim=True) if P else points.new_zeros(1, 1, 2)
-    fxy = torch.floor((blocks - lo) / cell)
-    top = (fxy.amax(dim=(0, 1)) if P else points.new_zeros(2)).tolist()
+    B = int(replicas)
+    if B > 1:  # each block from its own corner
+        blocks = points.reshape(B, points.shape[0] // B, 2)
+        fxy = torch.floor((blocks - blocks.amin(dim=1, keepdim=True)) / cell).view(-1, 2)
+    else:
+        fxy = torch.floor((points - points.min(dim=0).values) / cell)
+    top = fxy.max(dim=0).values.tolist()
     # checked before the int32 cast, which would wrap
     if not (top[0] < 1 << 31 and top[1] < 1 << 31):
         check_finite(points)
@@ -132,17 +134,16 @@ def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
                          f"width {cell:g}: too many for int32 cell ids (a particle far away "
                          "or not finite: has the system blown up?)")
     wx, wy = int(top[0]) + 1, int(top[1]) + 1
-    cols, rows, gap = replica_tiles(int(replicas))
+    cols, rows, gap = replica_tiles(B)
     ncx, ncy = cols * (wx + gap) - gap, rows * (wy + gap) - gap
     if ncx * ncy >= 1 << 31:
         raise ValueError(f"{ncx} x {ncy} cells of width {cell:g}: too many for int32 cell "
                          "ids (are the points spread over a huge area?)")
     cxy = fxy.to(torch.int32)
-    if replicas > 1:  # each replica's cells into its tile (whole cells: exact)
-        b = torch.arange(int(replicas), device=points.device, dtype=torch.int32)
+    if B > 1:  # each replica's cells into its tile (whole cells: exact)
+        b = torch.arange(B, device=points.device, dtype=torch.int32)
         tile = torch.stack([(b % cols) * (wx + gap), (b // cols) * (wy + gap)], dim=1)
-        cxy = cxy + tile[:, None, :]
-    cxy = cxy.reshape(-1, 2)
+        cxy = (cxy.view(B, -1, 2) + tile[:, None, :]).view(-1, 2)
     return cxy[:, 0] + ncx * cxy[:, 1], ncx, ncy
 
 
@@ -384,6 +385,12 @@ def table_sets(table: torch.Tensor) -> list[set[int]]:
     """The neighbour set of each row of a padded table (for tests)."""
     P = table.shape[0]
     return [set(v for v in row.tolist() if v < P) for row in table.cpu()]
+
+
+def _roots(d2: torch.Tensor) -> list[float]:
+    """The square roots of the ``(B,)`` squared displacements ``d2``, in double precision
+    on the host (one sync; the same wherever the policy reads them)."""
+    return [v ** 0.5 for v in d2.tolist()]
 
 
 class VerletList:
@@ -640,9 +647,9 @@ class VerletList:
         if self.disp is not None and self.disp_for is positions:
             return self.disp
         if self.disp2 is not None and self.disp_for is positions:
-            return self.disp2.sqrt().tolist()
+            return _roots(self.disp2)
         d = positions - self.reference
-        return self.replica_d2((d * d).sum(-1)).sqrt().tolist()
+        return _roots(self.replica_d2((d * d).sum(-1)))
 
     def displacement(self, positions: torch.Tensor) -> float:
         """Largest displacement of ``positions`` since the last build (all replicas)."""
@@ -651,8 +658,8 @@ class VerletList:
     def record(self, before: torch.Tensor, after: torch.Tensor, d2: torch.Tensor
                ) -> list[float] | None:
         """After a step from ``before`` to ``after``: keep ``d2``, the ``(B,)`` largest
-        squared displacement of each replica of ``after`` from the list positions
-        (:meth:`replica_d2` of the step's).
+        squared displacement of each replica of ``after`` from the list positions (as
+        the step computes it).
 
         With ``check_every = 1`` returns their roots (one host sync per step, which the
         rebuild check needs anyway); otherwise updates the device-side interval maxima
@@ -667,7 +674,7 @@ class VerletList:
             self.dmax2 = d2 if self.dmax2 is None else torch.maximum(self.dmax2, d2)
             self.vmax2 = v2 if self.vmax2 is None else torch.maximum(self.vmax2, v2)
             return None
-        self.disp = d2.sqrt().tolist()
+        self.disp = _roots(d2)
         return self.disp
 
     def _due(self, reach: list[float], half: float) -> list[int] | None:
@@ -711,8 +718,8 @@ class VerletList:
                 rebuild(due)
             return
         # sparse checks: every step since the last check must have kept within skin/2
-        worsts = (self.dmax2.sqrt().tolist() if self.dmax2 is not None else [0.0])
-        speeds = (self.vmax2.sqrt().tolist() if self.vmax2 is not None else [0.0])
+        worsts = _roots(self.dmax2) if self.dmax2 is not None else [0.0]
+        speeds = _roots(self.vmax2) if self.vmax2 is not None else [0.0]
         self.dmax2 = self.vmax2 = None
         disps = self.displacements(positions)
         worst, speed, disp = max(worsts), max(speeds), max(disps)

@@ -355,10 +355,11 @@ class Simulation:
             sp.prepare_eager(self._block, self.coeffs.eps_adh, s.dtype)  # the torch loop's
         nl = self.nlist
         x, theta, d2 = self._step_fn(s.positions, s.theta, self._noise(), nl.reference,
-                                     sp, self._lam_rows, self._v0, self._noise_r, self._k)
+                                     sp, self._lam_rows, self._v0, self._noise_r, self._k,
+                                     s.n_systems)
         # check_every 1: the rebuild check reads d2 anyway (one sync per step); else
         # device-side maxima over the interval, no sync here
-        disp = nl.record(s.positions, x, nl.replica_d2(d2))
+        disp = nl.record(s.positions, x, d2)
         self.state = replace(s, positions=x, theta=theta, step=s.step + 1)
         if disp is not None and not max(disp) <= 0.5 * nl.skin + self._max_motion:
             self._diverged(max(disp) - 0.5 * nl.skin)
