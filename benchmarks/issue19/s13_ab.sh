@@ -21,9 +21,12 @@ bench after --sizes 10000,100000 --modes compiled --out $O/s13_after_2.json
 bench before --sizes 10000,100000 --modes compiled --out $O/s13_before_2.json
 bench after --sizes 500 --replicas 16 --modes compiled --out $O/s13_after_16x500.json
 bench after --sizes 8000 --modes compiled --out $O/s13_after_8000.json
-# in one process, alternating: the batched 4 x 1000 job, and replica 0 of N = 10^4 alone
-python benchmarks/issue19/ab_commits.py "$K1" 2 6 150 1.0 all > $O/s13_ab_4x1000.txt 2>&1
-python benchmarks/issue19/ab_commits.py "$K4" 2 6 100 0.65 > $O/s13_ab_10k_single.txt 2>&1
+bench after --sizes 10000 --modes eager --out $O/s13_after_10k_eager.json
+# in one process, alternating: the batched 4 x 1000 job, replica 0 of N = 10^4 alone, and
+# the bench's 16 x 500 against 8000
+python benchmarks/issue19/ab_commits.py "$K1" 2 10 150 1.0 all > $O/s13_ab_4x1000.txt 2>&1
+python benchmarks/issue19/ab_commits.py "$K4" 2 10 100 0.65 > $O/s13_ab_10k_single.txt 2>&1
+python benchmarks/issue19/bench_pair_alternating.py 2 8 60 > $O/s13_pair.txt 2>&1
 # the replica policy: whole batch (ALONG 0) against the default, alike and mixed Pe
 R="python benchmarks/issue19/replica_rebuilds.py"
 { $R "$K4" 2 600 100 0,0.5,1 0.2,0.8; $R "$K4" 2 600 100 0,0.5
