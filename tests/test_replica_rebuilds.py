@@ -4,28 +4,20 @@ replica whose particles stayed keeps its list; checkpoints resume bit for bit.""
 
 from __future__ import annotations
 
-import contextlib
 import io
 
 import pytest
 import torch
+from test_step_table import BUILDS
+from test_step_table import _build_form as _form
 
 import torchrings as tr
-from torchrings import ModelParams, native, neighbors
+from torchrings import ModelParams, neighbors
 from torchrings.forces import same_ring_range
 from torchrings.neighbors import VerletList
 from torchrings.step_table import INDEX_MASK, compiled_step_pairs, step_pairs
 
 SKIN = 0.6
-BUILDS = ["native", "torch"]
-
-
-def _form(build: str):
-    if build == "torch":
-        return native.disabled()
-    if not native.load():
-        pytest.skip("native table build unavailable")
-    return contextlib.nullcontext()
 
 
 def _whole_build(sim):
