@@ -4,6 +4,7 @@ replica whose particles stayed keeps its list; checkpoints resume bit for bit.""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 
 import pytest
@@ -150,3 +151,32 @@ def test_sparse_checks_rebuild_per_replica_and_never_leave_the_skin():
             assert d <= 0.5 * SKIN + 1e-12
     assert sparse.nlist.n_replica_builds < 3 * sparse.nlist.n_builds
     assert float((dense.state.positions - sparse.state.positions).abs().max()) < 1e-9
+
+
+@pytest.mark.parametrize("check_every", [1, 4])
+def test_a_blown_up_replica_that_is_not_the_first_stops_the_run(check_every):
+    """A NaN in the last replica's positions raises ``Divergence`` within a few steps
+    (dense and sparse checks), though the other replicas' displacements are finite."""
+    plist, st = _mixed(N=20, pes=(0.4, 0.4))
+    sim = tr.Simulation(plist, st, seed=1, skin=SKIN, check_every=check_every)
+    sim.run(3)
+    x = sim.state.positions.clone()
+    x[25, 0, 0] = float("nan")
+    sim.state = dataclasses.replace(sim.state, positions=x)
+    with pytest.raises(tr.simulation.Divergence, match="not finite"):
+        sim.run(2 * check_every + 2)
+
+
+def test_rebuild_of_named_replicas_checks_them():
+    """``rebuild_neighbors(replicas=...)`` takes ascending, distinct, existing replicas;
+    anything else is a clear error naming the argument."""
+    plist, st = _mixed()
+    sim = tr.Simulation(plist, st, seed=1, skin=SKIN)
+    sim.run(2)
+    for bad in ([], [0, 0], [2, 0], [3], [-1]):
+        with pytest.raises(ValueError, match="replicas = "):
+            sim.rebuild_neighbors(replicas=bad)
+    sim.rebuild_neighbors(replicas=[0, 2])
+    whole = _whole_build(sim)
+    assert all(torch.equal(a, b) for a, b in zip(whole.tensors(), sim.step_pairs.tensors(),
+                                                 strict=True))

@@ -387,6 +387,12 @@ def table_sets(table: torch.Tensor) -> list[set[int]]:
     return [set(v for v in row.tolist() if v < P) for row in table.cpu()]
 
 
+def worst_of(values: list[float]) -> float:
+    """The largest of per-replica ``values``, NaN if any is NaN (Python's ``max`` would
+    skip a NaN that is not first, and a blown-up replica would go unnoticed)."""
+    return float("nan") if any(v != v for v in values) else max(values)
+
+
 def _roots(d2: torch.Tensor) -> list[float]:
     """The square roots of the ``(B,)`` squared displacements ``d2``, in double precision
     on the host (one sync; the same wherever the policy reads them)."""
@@ -652,8 +658,9 @@ class VerletList:
         return _roots(self.replica_d2((d * d).sum(-1)))
 
     def displacement(self, positions: torch.Tensor) -> float:
-        """Largest displacement of ``positions`` since the last build (all replicas)."""
-        return max(self.displacements(positions))
+        """Largest displacement of ``positions`` since the last build (all replicas;
+        NaN if any is)."""
+        return worst_of(self.displacements(positions))
 
     def record(self, before: torch.Tensor, after: torch.Tensor, d2: torch.Tensor
                ) -> list[float] | None:
@@ -712,7 +719,7 @@ class VerletList:
         half = 0.5 * self.skin
         if self.check_every == 1:
             disps = self.displacements(positions)
-            if max(disps) > half:
+            if worst_of(disps) > half:  # NaN: the step's own check raises
                 due = self._due(disps, half)
                 self._adapt_skin(due)
                 rebuild(due)
@@ -722,8 +729,10 @@ class VerletList:
         speeds = _roots(self.vmax2) if self.vmax2 is not None else [0.0]
         self.dmax2 = self.vmax2 = None
         disps = self.displacements(positions)
-        worst, speed, disp = max(worsts), max(speeds), max(disps)
-        if not (speed <= max_motion and worst == worst and disp == disp):
+        worst, speed, disp = worst_of(worsts), worst_of(speeds), worst_of(disps)
+        if not (worst == worst and disp == disp):  # a position is not finite
+            diverged(None)
+        if not speed <= max_motion:
             diverged(speed if speed == speed else None)
         if max(worst, disp) > half:
             raise RuntimeError(
@@ -734,7 +743,7 @@ class VerletList:
         if len(speeds) != len(disps):  # no motion kept since the build: one 0 for all
             speeds = speeds * len(disps)
         reach = [d + SPEED_MARGIN * v for d, v in zip(disps, speeds, strict=True)]
-        if max(reach) > half:  # the next step might leave the skin
+        if worst_of(reach) > half:  # the next step might leave the skin
             due = self._due(reach, half)
             self._adapt_skin(due)
             rebuild(due)

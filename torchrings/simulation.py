@@ -28,6 +28,7 @@ from .neighbors import (  # noqa: F401  (SPEED_MARGIN: was here)
     SPEED_MARGIN,
     VerletList,
     neighbor_pairs,
+    worst_of,
 )
 from .params import ModelParams
 from .state import RingState
@@ -254,6 +255,10 @@ class Simulation:
         s = self.state
         x = s.positions if at is None else at.to(s.device, s.dtype)
         nl = self.nlist
+        if replicas is not None and (list(replicas) != sorted(set(replicas)) or not replicas
+                                     or not 0 <= replicas[0] <= replicas[-1] < s.n_systems):
+            raise ValueError(f"replicas = {list(replicas)} is invalid: allowed are ascending, "
+                             f"distinct replica indices in 0 .. {s.n_systems - 1}")
         if (replicas is not None and self.step_pairs is not None
                 and self.step_pairs.counts is not None and nl.skin == self._table_skin
                 and (not self.compiled or native.build_active(x))
@@ -361,8 +366,8 @@ class Simulation:
         # device-side maxima over the interval, no sync here
         disp = nl.record(s.positions, x, d2)
         self.state = replace(s, positions=x, theta=theta, step=s.step + 1)
-        if disp is not None and not max(disp) <= 0.5 * nl.skin + self._max_motion:
-            self._diverged(max(disp) - 0.5 * nl.skin)
+        if disp is not None and not all(d <= 0.5 * nl.skin + self._max_motion for d in disp):
+            self._diverged(worst_of(disp) - 0.5 * nl.skin)  # NaN: "not finite"
 
     @property
     def _max_motion(self) -> float:
