@@ -225,10 +225,11 @@ def test_replica_seed_gives_common_starts(tmp_path: Path) -> None:
     assert float((a[:n] - b).abs().max()) < 1e-9
     assert not torch.allclose(a0[:n], a0[2 * n:], atol=1.0)
     assert not torch.allclose(a[:n], a[2 * n:], atol=1.0)
-    # the batch logs its replica lists' builds (3 at the first build, more later)
-    builds = {k: [e.value for e in events(job).Scalars(k)] for job, k in
-              ((job_a, "perf/replica_list_builds"), (job_a, "perf/neighbour_builds"))}
-    assert builds["perf/replica_list_builds"][0] == 3
+    # the batch logs its replica lists' builds (none at the record before the first
+    # step; then 1 to 3 per build: 3 at the first)
+    builds = {k: [e.value for e in events(job_a).Scalars(k)] for k in
+              ("perf/replica_list_builds", "perf/neighbour_builds")}
+    assert builds["perf/replica_list_builds"][0] == builds["perf/neighbour_builds"][0] == 0
     events_, lists = builds["perf/neighbour_builds"][-1], builds["perf/replica_list_builds"][-1]
     assert events_ >= 2 and events_ <= lists <= 3 * events_  # 1 to 3 lists per build
     assert "perf/replica_list_builds" not in events(job_b).Tags()["scalars"]
