@@ -6,11 +6,8 @@
 # Usage: bash benchmarks/issue19/s13_ab.sh OUTDIR
 set -x
 O=${1:-/tmp/s13}
-B="python -m torchrings.bench --dtypes float32 --warmup 1000 --settle 80 --steps 60 --repeats 3 --threads 2"
-bench() {  # VERSION ARGS...: the bench from /tmp, importing the frozen copy of VERSION
-  local v=$1; shift
-  env -C /tmp env PYTHONPATH=/tmp/s13_$v $B "$@"
-}
+source "$(dirname "$0")/frozen_bench.sh"
+bench() { frozen_bench "/tmp/s13_$1" "${@:2}"; }  # VERSION ARGS...
 C=experiments/campaign
 K4="$C/fig4/+experiment=fig4,Pe=0.4,replicas=2/checkpoints/ckpt_000000600000.pt"
 K1="$C/fig4/+experiment=fig4,N=1000,Pe=0.4,replicas=4/checkpoints/ckpt_000000600000.pt"
