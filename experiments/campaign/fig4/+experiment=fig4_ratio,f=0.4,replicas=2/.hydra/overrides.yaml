@@ -1,0 +1,12 @@
+- +experiment=fig4_ratio
+- f=0.4
+- replicas=2
+- t_max=6000
+- compile=true
+- threads=1
+- checkpoint_every=50
+- frame_every=500
+- snapshot_every=500
+- keep_checkpoints=1
+- progress_every=60
+- out=/work/main/experiments/campaign/fig4
