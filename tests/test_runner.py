@@ -226,7 +226,7 @@ def test_replica_seed_gives_common_starts(tmp_path: Path) -> None:
     assert not torch.allclose(a0[:n], a0[2 * n:], atol=1.0)
     assert not torch.allclose(a[:n], a[2 * n:], atol=1.0)
     # the batch logs its replica lists' builds (none at the record before the first
-    # step; then 1 to 3 per build: 3 at the first)
+    # step; then 1 to 3 replica lists per build)
     builds = {k: [e.value for e in events(job_a).Scalars(k)] for k in
               ("perf/replica_list_builds", "perf/neighbour_builds")}
     assert builds["perf/replica_list_builds"][0] == builds["perf/neighbour_builds"][0] == 0

@@ -649,18 +649,14 @@ class VerletList:
 
     def displacements(self, positions: torch.Tensor) -> list[float]:
         """Largest displacement of ``positions`` since the last build, per replica (from
-        the step's ``d2`` when it was recorded for them, else computed: a host sync)."""
+        the step's ``d2`` when it was recorded for them, else computed as the step does
+        it: a host sync; so a resumed run's first check is the uninterrupted run's)."""
         if self.disp is not None and self.disp_for is positions:
             return self.disp
         if self.disp2 is not None and self.disp_for is positions:
             return _roots(self.disp2)
         d = positions - self.reference
         return _roots(self.replica_d2((d * d).sum(-1)))
-
-    def displacement(self, positions: torch.Tensor) -> float:
-        """Largest displacement of ``positions`` since the last build (all replicas;
-        NaN if any is)."""
-        return worst_of(self.displacements(positions))
 
     def record(self, before: torch.Tensor, after: torch.Tensor, d2: torch.Tensor
                ) -> list[float] | None:
@@ -691,12 +687,12 @@ class VerletList:
         due = [b for b, r in enumerate(reach) if r > REBUILD_ALONG * half]
         return None if len(due) == len(reach) else due
 
-    def update(self, positions: torch.Tensor, rebuild: Callable[[list[int] | None], None],
+    def update(self, positions: torch.Tensor, rebuild: Callable[..., None],
                max_motion: float, diverged: Callable[[float | None], None],
                stale: bool = False) -> None:
-        """Before a step at ``positions``: call ``rebuild(replicas)`` (which builds this
-        list, by :meth:`build` or :meth:`mark_built`) when the policy says so, with the
-        replicas whose lists must be rebuilt (None: all).
+        """Before a step at ``positions``: call ``rebuild(replicas=...)`` (which builds
+        this list, by :meth:`build` or :meth:`mark_built`) when the policy says so, with
+        the replicas whose lists must be rebuilt (None: all).
 
         Each replica's list lasts until one of *its* particles has moved ``skin/2``:
         a replica whose particles stayed is not rebuilt with the one whose particle
@@ -708,7 +704,7 @@ class VerletList:
         are gone (rebuild now, as for a list never built).
         """
         if stale or not self.is_built_for(positions):
-            rebuild(None)
+            rebuild(replicas=None)
             self.since_check = 0
             self.next_check = self._safe_steps(0.0)
             return
@@ -722,7 +718,7 @@ class VerletList:
             if worst_of(disps) > half:  # NaN: the step's own check raises
                 due = self._due(disps, half)
                 self._adapt_skin(due)
-                rebuild(due)
+                rebuild(replicas=due)
             return
         # sparse checks: every step since the last check must have kept within skin/2
         worsts = _roots(self.dmax2) if self.dmax2 is not None else [0.0]
@@ -746,7 +742,7 @@ class VerletList:
         if worst_of(reach) > half:  # the next step might leave the skin
             due = self._due(reach, half)
             self._adapt_skin(due)
-            rebuild(due)
+            rebuild(replicas=due)
             disp = 0.0 if due is None else max(
                 [d for b, d in enumerate(disps) if b not in due], default=0.0)
         self.next_check = self._safe_steps(disp)

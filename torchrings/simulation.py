@@ -305,7 +305,7 @@ class Simulation:
 
         def choose(counts: torch.Tensor) -> tuple[int, ...]:
             merged.append(merge_counts(old.counts, counts, rep))
-            return choose_capacity(merged[0], old.capacity)
+            return choose_capacity(merged[-1], old.capacity)
 
         same_ring = same_ring_range(self.params) + nl.skin
         part = None
@@ -316,26 +316,19 @@ class Simulation:
         if part is None:  # too dense for the one-word runs: the eager search of the part
             i, j, d2, group = neighbor_pairs(sub_x.reshape(-1, 2), nl.radius,
                                              ring_size=s.n_per_ring, replicas=len(replicas))
-            merged.clear()
             part = step_pairs(i, j, d2, group, sub_x.shape[0] * s.n_per_ring, s.n_per_ring,
                               sub_types, same_ring, None, choose=choose)
         if layout(part.capacity) != layout(old.capacity):
             return False
         self.step_pairs = self._pairs = None
-        self._use_table(splice_replicas(old, part, rep, merged[0]))
+        self._use_table(splice_replicas(old, part, rep, merged[-1]))
         nl.mark_built(x, s.system, B, replicas=replicas)
         return True
 
     def _maybe_rebuild(self) -> None:
         """The Verlet list's rebuild policy (:meth:`VerletList.update`), before a step."""
-        self.nlist.update(self.state.positions, self._rebuild_due, self._max_motion,
+        self.nlist.update(self.state.positions, self.rebuild_neighbors, self._max_motion,
                           self._diverged, stale=self.step_pairs is None)
-
-    def _rebuild_due(self, replicas: list[int] | None) -> None:
-        if replicas is None:
-            self.rebuild_neighbors()
-        else:
-            self.rebuild_neighbors(replicas=replicas)
 
     # ------------------------------------------------------------------ stepping
     def _noise(self) -> torch.Tensor:
@@ -479,12 +472,9 @@ class Simulation:
         if isinstance(listed, str):  # legacy: the save rebuilt the list at these positions
             self.rebuild_neighbors()
         elif listed is not None:
+            # the next rebuild check computes the displacement from the list positions as
+            # the step does (VerletList.displacements): the uninterrupted run's, bit for bit
             self.rebuild_neighbors(at=listed)
-            # the displacement from the list positions, as the step computes it (so it
-            # is the uninterrupted run's bit for bit, and right for an edited state too)
-            x = self.state.positions
-            dx = x - nl.reference
-            nl.disp2, nl.disp_for = nl.replica_d2((dx * dx).sum(-1)), x
             dev, dt = self.state.device, self.state.dtype
             dmax, vmax = d.get("interval_max", [None, None])
             nl.dmax2, nl.vmax2 = (None if v is None else torch.tensor(
