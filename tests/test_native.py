@@ -489,6 +489,48 @@ def test_cell_runs_equal_the_torch_sort_and_runs(dtype):
         assert got[0].dtype == torch.int32 and got[1].dtype == dtype
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cell_ids_in_c_equal_the_torch_cells(dtype):
+    """:func:`native.cell_ids` gives :func:`neighbors.cell_ids`' ids and grid exactly: one
+    system and batches of 2, 3 and 16 replicas (each gridded alone, in its own tile), on
+    points at random scales and offsets, points exactly on cell edges, a simulated
+    batch, and one point per replica; and the C cell runs of a batch are the torch
+    ones."""
+    from torchrings import neighbors as nb
+
+    g = torch.Generator().manual_seed(5)
+    cases = []
+    for B in (1, 2, 3, 16):
+        for _ in range(6):
+            n = int(torch.randint(1, 2000, (1,), generator=g))
+            scale = float(10 ** (4 * torch.rand(1, generator=g) - 1))
+            x = torch.rand(B * n, 2, generator=g, dtype=torch.float64) * scale - scale / 3
+            cases.append((x.to(dtype), float(0.3 + 3 * torch.rand(1, generator=g)), B))
+        cases.append((torch.rand(B, 2, generator=g, dtype=dtype), 1.0, B))  # one point each
+    # on and next to cell edges, from a corner at 0, where a quotient rounded otherwise
+    # (a multiply by the reciprocal, say) floors to the next cell in ~5% of the points
+    cell = torch.tensor(1.15 / nb.CELLS_PER_CUTOFF, dtype=dtype)
+    on = torch.arange(0, 6000, dtype=dtype) * cell
+    on = torch.cat([on, torch.nextafter(on, on + 1), torch.nextafter(on, on - 1).clamp(min=0)])
+    cases.append((torch.stack([on, on.flip(0)], dim=1), 1.15, 3))
+    p = ModelParams(N=30, Lambda=10.0)
+    sim = tr.Simulation(p, tr.init_state(p, seed=2, dtype=dtype, replicas=3), seed=2)
+    sim.run(20)
+    batch = sim.state.positions.reshape(-1, 2)
+    cases.append((batch, 2.3, 3))
+    for points, radius, B in cases:
+        want = nb.cell_ids(points, radius, B)
+        got = native.cell_ids(points, radius, B)
+        assert torch.equal(got[0], want[0]) and got[1:] == want[1:], (B, radius)
+    assert cases[-1][0].shape[0] > 10 and want[1] > 20  # a real grid was compared
+    with native.disabled():
+        runs = nb.cell_runs(batch, 2.3, replicas=3)
+    assert all(torch.equal(a, b) for a, b in zip(native.cell_runs(batch, 2.3, 3), runs,
+                                                 strict=True))
+    with pytest.raises(TypeError, match="equal blocks"):
+        native.cell_ids(batch[:-1], 2.3, 3)
+
+
 @pytest.mark.parametrize("far", [3e9, float("inf"), float("-inf"), float("nan")])
 def test_a_particle_far_away_is_a_clear_error_in_both_builds(far):
     """A finite coordinate so far out that its cell index passes 2**31 wrapped to a

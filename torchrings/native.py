@@ -517,6 +517,70 @@ void table_fill_records(const int64_t* records, const int32_t* tagged,
     }
   }
 }
+/* ---- the table build's cells (neighbors.cell_ids) ---- */
+#define OMP(...) _Pragma(#__VA_ARGS__)
+#define CELL_IDS(SUFFIX, REAL)                                                          \
+int64_t cell_bounds_##SUFFIX(const REAL* pts, int64_t P, int64_t B, double cell,        \
+                             int64_t threads, REAL* lo, double* top) {                  \
+  /* per block b of the B equal blocks of P points: lo[2 b], lo[2 b + 1] = its least x  \
+     and y; top[0], top[1] = the largest floor((x - lo) / cell), floor((y - lo) / cell) \
+     of any block (in REAL, cell rounded to REAL as torch rounds a Python scalar: the   \
+     largest of neighbors.cell_ids' floors, the floor being monotone); returns 1 when a \
+     coordinate is not finite (nothing else is then meaningful) */                      \
+  const REAL c = (REAL)cell;                                                            \
+  const int64_t n = B > 0 ? P / B : 0;                                                  \
+  double tx = 0.0, ty = 0.0;                                                            \
+  int bad = 0;                                                                          \
+  for (int64_t b = 0; b < B; ++b) {                                                     \
+    const REAL* q = pts + 2 * b * n;                                                    \
+    REAL x0 = INFINITY, y0 = INFINITY, x1 = -INFINITY, y1 = -INFINITY;                  \
+    int nonfinite = 0;                                                                  \
+    OMP(omp parallel for if (threads > 1 && n > 65536) num_threads(threads)             \
+        reduction(min: x0, y0) reduction(max: x1, y1) reduction(|: nonfinite))          \
+    for (int64_t i = 0; i < n; ++i) {                                                   \
+      const REAL x = q[2 * i], y = q[2 * i + 1];                                        \
+      nonfinite |= !isfinite(x) | !isfinite(y);                                         \
+      x0 = x < x0 ? x : x0; x1 = x > x1 ? x : x1;                                       \
+      y0 = y < y0 ? y : y0; y1 = y > y1 ? y : y1;                                       \
+    }                                                                                   \
+    bad |= nonfinite;                                                                   \
+    lo[2 * b] = x0;                                                                     \
+    lo[2 * b + 1] = y0;                                                                 \
+    const double fx = (double)floor((x1 - x0) / c), fy = (double)floor((y1 - y0) / c);  \
+    tx = fx > tx ? fx : tx;                                                             \
+    ty = fy > ty ? fy : ty;                                                             \
+  }                                                                                     \
+  top[0] = tx;                                                                          \
+  top[1] = ty;                                                                          \
+  return bad;                                                                           \
+}                                                                                       \
+void cell_ids_##SUFFIX(const REAL* pts, int64_t P, int64_t B, double cell,              \
+                       const REAL* lo, int64_t ncx, int64_t tile_w, int64_t tile_h,     \
+                       int64_t cols, int64_t threads, int32_t* cid) {                   \
+  /* neighbors.cell_ids: block b's points in cells floor((x - lo) / cell) from its own  \
+     corner, moved by whole cells to its tile (column b % cols, row b / cols; tiles     \
+     tile_w x tile_h cells apart), row major on a grid ncx cells wide */                \
+  const REAL c = (REAL)cell;                                                            \
+  const int64_t n = B > 0 ? P / B : 0;                                                  \
+  for (int64_t b = 0; b < B; ++b) {                                                     \
+    const REAL* q = pts + 2 * b * n;                                                    \
+    const REAL x0 = lo[2 * b], y0 = lo[2 * b + 1];                                      \
+    const int32_t ox = (int32_t)((b % cols) * tile_w);                                  \
+    const int32_t oy = (int32_t)((b / cols) * tile_h);                                  \
+    int32_t* out = cid + b * n;                                                         \
+    OMP(omp parallel for if (threads > 1 && n > 16384) num_threads(threads)             \
+        schedule(static))                                                               \
+    for (int64_t i = 0; i < n; ++i) {                                                   \
+      const int32_t cx = (int32_t)floor((q[2 * i] - x0) / c) + ox;                      \
+      const int32_t cy = (int32_t)floor((q[2 * i + 1] - y0) / c) + oy;                  \
+      out[i] = cx + (int32_t)ncx * cy;                                                  \
+    }                                                                                   \
+  }                                                                                     \
+}
+
+CELL_IDS(f32, float)
+CELL_IDS(f64, double)
+
 /* ---- the table build's cell sort and stencil runs (neighbors.cell_runs) ---- */
 #define CELL_RUNS(SUFFIX, REAL)                                                         \
 int64_t cell_runs_##SUFFIX(const REAL* pts, const int32_t* cid, int64_t P, int64_t ncx, \
@@ -757,11 +821,12 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
 #: :func:`~torchrings.step_table.overflow_columns`, and the table build's passes
 #: (:func:`torchrings.step_table._candidates`, ``_count_pass``, ``_pop_lowest``,
 #: ``_fill_pass``: the keep rule, the counts, the slot order; the cell sort and stencil
-#: runs, :func:`torchrings.neighbors.cell_sort` and :func:`~torchrings.neighbors.stencil_runs`).
+#: runs, :func:`torchrings.neighbors.cell_sort` and :func:`~torchrings.neighbors.stencil_runs`,
+#: with the cells of :func:`~torchrings.neighbors.cell_ids` and their grid).
 #: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
 #: (with a warning) until the C has the term too and this line the new value: so a new
 #: pair term is never silently left out of the step.
-MIRRORED = "c5a9c47558ecea63:f1429b4c98f32258:d76061b33fae00f8"
+MIRRORED = "c5a9c47558ecea63:f1429b4c98f32258:957d881b870f4d4a"
 
 #: The float32 count pass: ``"runs"`` (one particle at a time, the candidates of each of
 #: its stencil runs 8 a vector: contiguous loads, no gathers; ``benchmarks/RESULTS.md``,
@@ -857,6 +922,13 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
     for name in ("cell_runs_f32", "cell_runs_f64"):
         getattr(lib, name).argtypes = [vp] * 2 + [i64] * 5 + [vp] * 7
         getattr(lib, name).restype = i64
+    for real in ("f32", "f64"):
+        getattr(lib, f"cell_bounds_{real}").argtypes = [vp, i64, i64, ctypes.c_double, i64,
+                                                        vp, vp]
+        getattr(lib, f"cell_bounds_{real}").restype = i64
+        getattr(lib, f"cell_ids_{real}").argtypes = [vp, i64, i64, ctypes.c_double, vp] + \
+            [i64] * 5 + [vp]
+        getattr(lib, f"cell_ids_{real}").restype = None
     lib.ring_components.restype = None
     lib.overflow_columns.argtypes = [vp, i64, i64, i64, vp, vp]
     lib.overflow_columns.restype = i64
@@ -874,9 +946,16 @@ def _tokens(fn: Callable) -> str:
     doc = ast.get_docstring(ast.parse(src.lstrip()).body[0], clean=False)
     skip = {tokenize.COMMENT, tokenize.NL, tokenize.NEWLINE, tokenize.INDENT,
             tokenize.DEDENT, tokenize.ENDMARKER}
+
+    def is_doc(token: str) -> bool:  # an f-string (a STRING token before 3.12) is not
+        try:
+            return ast.literal_eval(token) == doc
+        except ValueError:
+            return False
+
     return " ".join(t.string for t in tokenize.generate_tokens(io.StringIO(src).readline)
                     if t.type not in skip and not (t.type == tokenize.STRING and doc
-                                                   and ast.literal_eval(t.string) == doc))
+                                                   and is_doc(t.string)))
 
 
 def fingerprint() -> str:
@@ -894,7 +973,8 @@ def fingerprint() -> str:
     return ":".join((digest(kernels.pair_block, kernels.table_sums, kernels.step_table_sums),
                      digest(st.unpack_slots, st.overflow_columns, codes),
                      digest(st._candidates, st._count_pass, st._pop_lowest, st._fill_pass,
-                            st.TAG_BIT, st.ROWS, nb.cell_sort, nb.stencil_runs,
+                            st.TAG_BIT, st.ROWS, nb.cell_sort, nb.stencil_runs, nb.cell_ids,
+                            nb.cell_grid, nb.replica_tiles, nb.TILE_GAP,
                             nb.CELLS_PER_CUTOFF)))
 
 
@@ -1166,15 +1246,46 @@ def release_buffers() -> None:
         _pool_free.clear()
 
 
+def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
+             ) -> tuple[torch.Tensor, int, int]:
+    """:func:`torchrings.neighbors.cell_ids` of ``(P, 2)`` contiguous float32 or float64
+    CPU points in C: the same ids and grid, and the same errors (a particle far away,
+    points not finite). Two passes (each block's least coordinates and the grid's
+    extent, then the ids) where torch makes about eight; the floors are taken of the
+    same rounded quotients as torch's (``-ffp-contract=off``)."""
+    from .neighbors import CELLS_PER_CUTOFF, cell_grid, check_finite
+
+    lib = _kernel("cell_ids")
+    P, B = points.shape[0], int(replicas)
+    if (points.dtype not in (torch.float32, torch.float64) or points.shape != (P, 2)
+            or points.device.type != "cpu" or B < 1 or P % B):
+        raise TypeError(f"native cell_ids: points must be (P, 2) float32 or float64 on the "
+                        f"CPU in {B} equal blocks, got {tuple(points.shape)} {points.dtype} "
+                        f"on {points.device}")
+    points = points.detach().contiguous()
+    cell = float(radius) / CELLS_PER_CUTOFF
+    suffix = "f32" if points.dtype == torch.float32 else "f64"
+    lo = torch.empty((B, 2), dtype=points.dtype)
+    top = (ctypes.c_double * 2)()
+    threads = torch.get_num_threads()
+    if getattr(lib, f"cell_bounds_{suffix}")(points.data_ptr(), P, B, cell, threads,
+                                              lo.data_ptr(), top):
+        check_finite(points)  # raises
+    ncx, ncy, tile_w, tile_h, cols = cell_grid(list(top), cell, B, points)
+    cid = torch.empty(P, dtype=torch.int32)
+    getattr(lib, f"cell_ids_{suffix}")(points.data_ptr(), P, B, cell, lo.data_ptr(), ncx,
+                                       tile_w, tile_h, cols, threads, cid.data_ptr())
+    return cid, ncx, ncy
+
+
 def cell_runs(points: torch.Tensor, radius: float, replicas: int = 1
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`torchrings.neighbors.cell_runs` of ``(P, 2)`` float32 or float64 CPU points
     (``replicas`` equal blocks, each gridded alone),
     with the sort (a stable counting sort by cell) and the stencil runs in C:
     ``(order, sx, sy, start, length)``, the same integers and coordinates. The cells are
-    :func:`torchrings.neighbors.cell_ids`' (in torch, so that every point falls in the
-    cell the torch code puts it in)."""
-    from .neighbors import CELLS_PER_CUTOFF, cell_ids
+    :func:`torchrings.neighbors.cell_ids`' (:func:`cell_ids`: the same ids, in C)."""
+    from .neighbors import CELLS_PER_CUTOFF
 
     lib = _kernel("cell_runs")
     P = points.shape[0]
@@ -1184,7 +1295,6 @@ def cell_runs(points: torch.Tensor, radius: float, replicas: int = 1
                         f"CPU, got {tuple(points.shape)} {points.dtype} on {points.device}")
     pts = points.detach().contiguous()
     cid, ncx, ncy = cell_ids(pts, radius, replicas)
-    cid = cid.contiguous()
     rows = 2 * CELLS_PER_CUTOFF + 1
     order = _buffer((P,), torch.int32)
     sx, sy = _buffer((P,), pts.dtype), _buffer((P,), pts.dtype)

@@ -118,7 +118,8 @@ def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
     each replica's rows exactly as its build alone does (the per-replica rebuilds of
     :meth:`VerletList.update` rely on it). Points that are not finite raise
     :func:`check_finite`'s error (they make the grid's extent NaN or inf, which the
-    extent's check catches: no pass of its own)."""
+    extent's check catches: no pass of its own). The C build computes the same ids
+    (:func:`torchrings.native.cell_ids`)."""
     cell = float(radius) / CELLS_PER_CUTOFF
     B = int(replicas)
     if B > 1:  # each block from its own corner
@@ -126,7 +127,22 @@ def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
         fxy = torch.floor((blocks - blocks.amin(dim=1, keepdim=True)) / cell).view(-1, 2)
     else:
         fxy = torch.floor((points - points.min(dim=0).values) / cell)
-    top = fxy.max(dim=0).values.tolist()
+    ncx, ncy, tile_w, tile_h, cols = cell_grid(fxy.max(dim=0).values.tolist(), cell, B,
+                                               points)
+    cxy = fxy.to(torch.int32)
+    if B > 1:  # each replica's cells into its tile (whole cells: exact)
+        b = torch.arange(B, device=points.device, dtype=torch.int32)
+        tile = torch.stack([(b % cols) * tile_w, (b // cols) * tile_h], dim=1)
+        cxy = (cxy.view(B, -1, 2) + tile[:, None, :]).view(-1, 2)
+    return cxy[:, 0] + ncx * cxy[:, 1], ncx, ncy
+
+
+def cell_grid(top: list[float], cell: float, replicas: int, points: torch.Tensor
+              ) -> tuple[int, int, int, int, int]:
+    """The grid of :func:`cell_ids` whose replicas' largest cell indices are ``top``
+    (x, y): ``(ncx, ncy, tile_w, tile_h, cols)``, tiles ``tile_w x tile_h`` cells apart in
+    ``cols`` columns; a clear error where the ids would not fit int32 (a particle far
+    away) or ``points`` are not finite (which make ``top`` NaN or inf)."""
     # checked before the int32 cast, which would wrap
     if not (top[0] < 1 << 31 and top[1] < 1 << 31):
         check_finite(points)
@@ -134,17 +150,12 @@ def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
                          f"width {cell:g}: too many for int32 cell ids (a particle far away "
                          "or not finite: has the system blown up?)")
     wx, wy = int(top[0]) + 1, int(top[1]) + 1
-    cols, rows, gap = replica_tiles(B)
+    cols, rows, gap = replica_tiles(replicas)
     ncx, ncy = cols * (wx + gap) - gap, rows * (wy + gap) - gap
     if ncx * ncy >= 1 << 31:
         raise ValueError(f"{ncx} x {ncy} cells of width {cell:g}: too many for int32 cell "
                          "ids (are the points spread over a huge area?)")
-    cxy = fxy.to(torch.int32)
-    if B > 1:  # each replica's cells into its tile (whole cells: exact)
-        b = torch.arange(B, device=points.device, dtype=torch.int32)
-        tile = torch.stack([(b % cols) * (wx + gap), (b // cols) * (wy + gap)], dim=1)
-        cxy = (cxy.view(B, -1, 2) + tile[:, None, :]).view(-1, 2)
-    return cxy[:, 0] + ncx * cxy[:, 1], ncx, ncy
+    return ncx, ncy, wx + gap, wy + gap, cols
 
 
 #: Empty cells between two replicas' tiles of :func:`cell_ids` (more than a stencil's
