@@ -14,8 +14,10 @@ from torchrings.neighbors import VerletList, cell_runs
 from torchrings.step_table import (
     INDEX_MASK,
     _popcount,
+    best_layout,
     choose_capacity,
     compiled_step_pairs,
+    layout_cost,
     level_shapes,
     run_length,
     step_pairs,
@@ -78,6 +80,36 @@ def test_run_length_rounds_and_refuses_overlong_runs():
     assert run_length(torch.tensor([[62]])) == 62
     assert run_length(torch.tensor([[63]])) is None
     assert word_dtype(30) == torch.int32 and word_dtype(31) == torch.int64
+
+
+def test_best_layout_is_the_first_least_cost_of_every_layout():
+    """:func:`best_layout` (every cost at once) picks the layout a loop over all layouts
+    picks (the first of least :func:`layout_cost`, one-level layouts first), on 300
+    random count histograms (Poisson, long tails, one or two values, none), for one and
+    two levels and both growths; and it is not a trivial choice (layouts of one and two
+    levels, several K0)."""
+    g = torch.Generator().manual_seed(4)
+    picked = set()
+    for trial in range(300):
+        P = int(torch.randint(1, 4000, (1,), generator=g))
+        counts = torch.poisson(torch.full((P,), float(torch.rand(1, generator=g)) * 30),
+                               generator=g).to(torch.int64)
+        if trial % 5 == 0:  # a few crowded particles: a long tail
+            counts[:int(torch.randint(0, 6, (1,), generator=g))] += 40
+        if trial % 7 == 0:
+            counts = torch.full((P,), trial % 4, dtype=torch.int64)
+        hist = torch.bincount(counts, minlength=1).tolist()
+        kmax = len(hist) - 1
+        above = [sum(hist[k + 1:]) for k in range(kmax + 1)] + [0]
+        for levels in (1, 2):
+            layouts = [(k0,) for k0 in range(1, max(kmax, 1) + 1)]
+            if levels == 2:
+                layouts += [(a, b) for a in range(1, kmax) for b in range(1, kmax - a)]
+            for growth in (1.0, 1.5):
+                want = min(layouts, key=lambda lay, g=growth: layout_cost(lay, P, above, g))
+                assert best_layout(P, above, growth, levels) == want, (trial, levels)
+                picked.add(want)
+    assert any(len(lay) == 2 for lay in picked) and len({lay[0] for lay in picked}) > 5
 
 
 @pytest.mark.parametrize("build", BUILDS)

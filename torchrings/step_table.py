@@ -225,22 +225,14 @@ def choose_capacity(counts: torch.Tensor, old: tuple[int, ...] | None,
     above = [0] * (kmax + 2)  # above[k]: particles with more than k neighbours
     for k in range(kmax - 1, -1, -1):
         above[k] = above[k + 1] + hist[k + 1]
-    g2 = growth * growth
+
+    def cost(layout: tuple[int, ...]) -> float:
+        return layout_cost(layout, P, above, growth)
 
     def q_of(k: int) -> int:
         return above[k] if k <= kmax else 0
 
-    def cost(layout: tuple[int, ...]) -> float:
-        start, total = layout[0], float(layout[0] * P)
-        for width in layout[1:]:  # fixed-width levels
-            total += g2 * width * max(q_of(start), 16) + LEVEL_COST * P
-            start += width
-        return total + g2 * max(kmax - start, 1) * max(q_of(start), 16) + LEVEL_COST * P
-
-    layouts = [(k0,) for k0 in range(1, max(kmax, 1) + 1)]
-    if max_levels >= 2:
-        layouts += [(k0, k1) for k0 in range(1, kmax) for k1 in range(1, kmax - k0)]
-    best = min(layouts, key=cost)
+    best = best_layout(P, above, growth, max_levels)
     levels = level_shapes(old) if old is not None else []
     layout = (old[0], *(K for _, K, _ in levels[:-1])) if old is not None else best
     if old is None or (adapt and layout != best and cost(layout) > RELAYOUT * cost(best)):
@@ -253,6 +245,49 @@ def choose_capacity(counts: torch.Tensor, old: tuple[int, ...] | None,
         out += [K, max(_grow(Q_old, q_of(start), growth, 16), 16)]
         start += K
     return tuple(out)
+
+
+def layout_cost(layout: tuple[int, ...], P: int, above: list[int], growth: float) -> float:
+    """:func:`choose_capacity`'s cost of ``layout`` (``(K0,)`` or ``(K0, K1)``) for ``P``
+    particles of which ``above[k]`` have more than ``k`` neighbours (``above`` ends with
+    the two zeros past the most neighbours): the main table's slots, then each level's
+    slots ``growth^2`` times and :data:`LEVEL_COST` rows per level."""
+    kmax, g2 = len(above) - 2, growth * growth
+
+    def q_of(k: int) -> int:
+        return above[k] if k <= kmax else 0
+
+    start, total = layout[0], float(layout[0] * P)
+    for width in layout[1:]:  # fixed-width levels
+        total += g2 * width * max(q_of(start), 16) + LEVEL_COST * P
+        start += width
+    return total + g2 * max(kmax - start, 1) * max(q_of(start), 16) + LEVEL_COST * P
+
+
+def best_layout(P: int, above: list[int], growth: float, max_levels: int = MAX_LEVELS
+                ) -> tuple[int, ...]:
+    """The layout of least :func:`layout_cost`: of ``(K0,)``, ``K0 = 1 .. kmax``, then
+    (``max_levels >= 2``) ``(K0, K1)`` with ``K0 + K1 < kmax``, the first of equal costs in
+    that order; every cost at once, in float64 with :func:`layout_cost`'s operations in
+    its order (so the same sums: a test compares them), where a loop over the
+    ~kmax^2 / 2 layouts cost about a millisecond of Python per build."""
+    kmax, g2, f64 = len(above) - 2, growth * growth, torch.float64
+    q = torch.tensor([max(a, 16) for a in above[:kmax + 1]] + [16], dtype=f64)
+    level = LEVEL_COST * P
+    k0 = torch.arange(1, max(kmax, 1) + 1)
+    rest = (kmax - k0).clamp(min=1).to(f64)
+    costs = [(k0 * P).to(f64) + g2 * rest * q[k0.clamp(max=kmax + 1)] + level]
+    if max_levels >= 2 and kmax > 2:
+        a, b = torch.meshgrid(torch.arange(1, kmax), torch.arange(1, kmax), indexing="ij")
+        keep = a + b < kmax
+        a, b = a[keep], b[keep]  # K0 major, as the loop's order
+        first = (a * P).to(f64) + (g2 * b.to(f64) * q[a] + level)
+        costs.append(first + g2 * (kmax - a - b).clamp(min=1).to(f64) * q[a + b] + level)
+    at = int(torch.argmin(torch.cat(costs)))
+    if at < k0.shape[0]:
+        return (int(k0[at]),)
+    at -= k0.shape[0]
+    return int(a[at]), int(b[at])
 
 
 def level_shapes(capacity: tuple[int, ...]) -> list[tuple[int, int, int]]:
