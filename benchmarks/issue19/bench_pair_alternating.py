@@ -12,9 +12,7 @@ the step kernel alone (no rebuild).
 # ruff: noqa: E402  (threads are set before the imports)
 
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import torch
 
@@ -22,21 +20,9 @@ torch.set_num_threads(int(sys.argv[1]) if len(sys.argv) > 1 else 2)
 rounds = int(sys.argv[2]) if len(sys.argv) > 2 else 8
 steps = int(sys.argv[3]) if len(sys.argv) > 3 else 60
 
-from torchrings import bench
-from torchrings.params import ModelParams
-from torchrings.simulation import DEFAULT_SKIN, Simulation
-from torchrings.state import RingState
+from pair_systems import pair_systems
 
-sims = {}
-with tempfile.TemporaryDirectory() as tmp:
-    for name, N, B in (("16 x 500", 500, 16), ("8000", 8000, 1)):
-        path = Path(tmp) / f"eq_{N}_{B}.pt"
-        bench.equilibrate(N, B, 1000, 0, None, path)
-        state = RingState.from_state_dict(torch.load(path, weights_only=True))
-        sim = Simulation(ModelParams(N=N, **bench.BENCH_MODEL), state, seed=1,
-                         skin=DEFAULT_SKIN, compile=True)
-        sim.run(80)  # compile, settle
-        sims[name] = sim
+sims = pair_systems()
 
 times = {k: [] for k in sims}
 builds = {k: sims[k].nlist.n_builds for k in sims}

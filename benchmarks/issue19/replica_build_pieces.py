@@ -10,21 +10,19 @@ overflow columns, the list's bookkeeping), and the grid's and candidates' sizes.
 # ruff: noqa: E402  (threads are set before the imports)
 
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import torch
 
 torch.set_num_threads(int(sys.argv[1]) if len(sys.argv) > 1 else 2)
 rounds = int(sys.argv[2]) if len(sys.argv) > 2 else 6
 
+from pair_systems import pair_systems
+
 import torchrings.simulation as simulation
-from torchrings import bench, native
+from torchrings import native
 from torchrings import neighbors as nb
 from torchrings import step_table as st
-from torchrings.params import ModelParams
-from torchrings.state import RingState
 
 spent: dict[str, dict[str, float]] = {}
 current = [""]
@@ -43,16 +41,7 @@ def timed(module, name):
     setattr(module, name, wrapper)
 
 
-sims = {}
-with tempfile.TemporaryDirectory() as tmp:
-    for name, N, B in (("16 x 500", 500, 16), ("8000", 8000, 1)):
-        path = Path(tmp) / f"eq_{N}_{B}.pt"
-        bench.equilibrate(N, B, 1000, 0, None, path)
-        state = RingState.from_state_dict(torch.load(path, weights_only=True))
-        sim = simulation.Simulation(ModelParams(N=N, **bench.BENCH_MODEL), state, seed=1,
-                                    skin=simulation.DEFAULT_SKIN, compile=True)
-        sim.run(80)
-        sims[name] = sim
+sims = pair_systems()
 
 for name in ("compiled_step_pairs", "choose_capacity"):
     timed(simulation, name)
