@@ -1272,7 +1272,7 @@ def cell_ids(points: torch.Tensor, radius: float, replicas: int = 1
                                               lo.data_ptr(), top):
         check_finite(points)  # raises
     ncx, ncy, tile_w, tile_h, cols = cell_grid(list(top), cell, B, points)
-    cid = torch.empty(P, dtype=torch.int32)
+    cid = _buffer((P,), torch.int32)
     getattr(lib, f"cell_ids_{suffix}")(points.data_ptr(), P, B, cell, lo.data_ptr(), ncx,
                                        tile_w, tile_h, cols, threads, cid.data_ptr())
     return cid, ncx, ncy
@@ -1289,12 +1289,8 @@ def cell_runs(points: torch.Tensor, radius: float, replicas: int = 1
 
     lib = _kernel("cell_runs")
     P = points.shape[0]
-    if (points.dtype not in (torch.float32, torch.float64) or points.shape != (P, 2)
-            or points.device.type != "cpu"):
-        raise TypeError(f"native cell_runs: points must be (P, 2) float32 or float64 on the "
-                        f"CPU, got {tuple(points.shape)} {points.dtype} on {points.device}")
     pts = points.detach().contiguous()
-    cid, ncx, ncy = cell_ids(pts, radius, replicas)
+    cid, ncx, ncy = cell_ids(pts, radius, replicas)  # checks the points
     rows = 2 * CELLS_PER_CUTOFF + 1
     order = _buffer((P,), torch.int32)
     sx, sy = _buffer((P,), pts.dtype), _buffer((P,), pts.dtype)

@@ -269,14 +269,15 @@ def best_layout(P: int, above: list[int], growth: float, max_levels: int = MAX_L
     """The layout of least :func:`layout_cost`: of ``(K0,)``, ``K0 = 1 .. kmax``, then
     (``max_levels >= 2``) ``(K0, K1)`` with ``K0 + K1 < kmax``, the first of equal costs in
     that order; every cost at once, in float64 with :func:`layout_cost`'s operations in
-    its order (so the same sums: a test compares them), where a loop over the
-    ~kmax^2 / 2 layouts cost about a millisecond of Python per build."""
+    its order (so the same sums: a test compares them). A loop over the ~kmax^2 / 2
+    layouts made ``choose_capacity`` cost 2.0-8.1 ms at 31-66 neighbours (0.7-1.0 ms
+    this way) and the same 1.1 ms at 19 (``benchmarks/issue19/choose_capacity_ab.py``)."""
     kmax, g2, f64 = len(above) - 2, growth * growth, torch.float64
     q = torch.tensor([max(a, 16) for a in above[:kmax + 1]] + [16], dtype=f64)
     level = LEVEL_COST * P
     k0 = torch.arange(1, max(kmax, 1) + 1)
     rest = (kmax - k0).clamp(min=1).to(f64)
-    costs = [(k0 * P).to(f64) + g2 * rest * q[k0.clamp(max=kmax + 1)] + level]
+    costs = [(k0 * P).to(f64) + g2 * rest * q[k0] + level]  # k0 <= kmax + 1
     if max_levels >= 2 and kmax > 2:
         a, b = torch.meshgrid(torch.arange(1, kmax), torch.arange(1, kmax), indexing="ij")
         keep = a + b < kmax
