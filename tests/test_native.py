@@ -202,6 +202,7 @@ def test_a_pair_term_added_to_the_torch_loop_only_turns_the_native_one_off(monke
     assert "disagrees with pair_block" in native._self_check()
     monkeypatch.setattr(native, "_tried", False)
     monkeypatch.setattr(native, "_loaded", False)
+    monkeypatch.setattr(native, "_ring_loaded", native._ring_loaded)  # restored after
     with caplog.at_level("WARNING", logger="torchrings"):
         assert not native.load()
     assert "native pair loop not used" in caplog.text
@@ -222,6 +223,7 @@ def test_an_edited_keep_rule_turns_the_native_table_build_off(monkeypatch):
     assert native.fingerprint() != native.MIRRORED
     monkeypatch.setattr(native, "_tried", False)
     monkeypatch.setattr(native, "_loaded", False)
+    monkeypatch.setattr(native, "_ring_loaded", native._ring_loaded)  # restored after
     assert not native.load()
     assert not native.build_active(torch.zeros(2))
 
@@ -580,3 +582,125 @@ def test_c_overflow_columns_equal_the_torch_ones():
         if q:
             with pytest.raises(ValueError, match="more than Q"):
                 native.overflow_columns(counts, start, q - 1)
+
+
+def _ring_case(R: int, n: int, seed: int = 0):
+    """Rings of ``n`` round ``R`` random centres, a quarter of them pushed past the wall,
+    with random pair sums (contact counts 0-3, a seventh of the particles without any):
+    the inputs of :func:`native.ring_step` and of the torch ring forces."""
+    from torchrings.forces import coefficients
+    from torchrings.kernels import padded_planes, step_constants
+
+    k = step_constants(coefficients(ModelParams(), 1, torch.device("cpu"), torch.float32))
+    g = torch.Generator().manual_seed(seed)
+    ang = torch.arange(n) * 2 * torch.pi / n
+    x = (torch.stack([torch.cos(ang), torch.sin(ang)], -1)[None]
+         * 1.6 * (1 + 0.1 * torch.rand(R, n, 1, generator=g))
+         + (torch.rand(R, 1, 2, generator=g) * 2 - 1) * k.R0 * 0.75)
+    wall = min((R + 3) // 4, R - 1)
+    x[:wall] *= k.R0 * 1.01 / x[:wall].norm(dim=-1, keepdim=True)
+    xb, yb = padded_planes(x)
+    sums = torch.randn(4, R * n, generator=g)
+    sums[2:] = torch.randint(0, 4, (2, R * n), generator=g).float().sort(0).values
+    sums[2:, ::7] = 0
+    lam_rows = torch.rand(R, 3, generator=g)
+    theta, v0 = torch.rand(R, generator=g) * 7, torch.rand(R, generator=g)
+    ref = x + 0.1 * torch.randn(R, n, 2, generator=g)
+    return k, x, (xb, yb, sums, lam_rows, theta, v0, ref)
+
+
+def _torch_ring_step(x, xb, yb, sums, lam_rows, theta, v0, ref, k, replicas):
+    from torchrings.integrate import euler_update
+    from torchrings.kernels import ring_forces
+
+    R, n, _ = x.shape
+    f = ring_forces(xb, yb, *(v.view(R, n) for v in sums), lam_rows, k)
+    return euler_update(x[..., 0], x[..., 1], *f, theta, v0, ref, k, replicas)
+
+
+@pytest.mark.parametrize("R,n,replicas", [(2, 10, 1), (7, 10, 7), (100, 10, 4), (31, 17, 1),
+                                          (13, 5, 1), (12, 3, 4), (5, 2, 5)])
+def test_ring_step_equals_the_compiled_torch_forces_and_move_bit_for_bit(R, n, replicas):
+    """The step after the pair sums in C (the forces along the rings, wall, tension and
+    area, then the move and each replica's largest displacement) gives the compiled
+    torch ``ring_forces`` + ``euler_update`` bit for bit: rings of 10 and 17 (a vector
+    spans two rings: broadcasts) and of 5, 3 and 2 (gathers), particle counts that are
+    not multiples of 8 (the masked last vector), replicas that end inside a vector."""
+    from torchrings.kernels import ring_constants
+
+    torch._dynamo.reset()
+    k, x, args = _ring_case(R, n)
+    rn = x.norm(dim=-1)
+    assert bool((rn > k.R0).any()) and bool((rn < k.R0 - k.wall_band).any())
+    got = native.ring_step(*args, replicas, [*ring_constants(k), k.dt, k.mu])
+    want = torch.compile(_torch_ring_step, dynamic=False)(x, *args, k, replicas)
+    for a, b in zip(got, want, strict=True):
+        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
+    assert got[1].shape == (replicas,) and bool((got[1] > 0).all())
+
+
+def test_ring_step_reports_a_non_finite_replica_only():
+    """A NaN position in one replica makes that replica's largest displacement NaN (the
+    rebuild check then raises) and leaves the others' as the torch code's."""
+    from torchrings.kernels import padded_planes, ring_constants
+
+    k, x, args = _ring_case(12, 10)
+    x[5, 3, 0] = float("nan")  # ring 5: replica 1 of 3
+    xb, yb = padded_planes(x)
+    args = (xb, yb, *args[2:])
+    got = native.ring_step(*args, 3, [*ring_constants(k), k.dt, k.mu])[1]
+    want = _torch_ring_step(x, *args, k, 3)[1]
+    assert bool(got[1].isnan()) and bool(want[1].isnan())
+    assert torch.equal(got[[0, 2]], want[[0, 2]]) and bool(got[[0, 2]].isfinite().all())
+
+
+def test_ring_step_refuses_wrong_input_and_has_a_consistent_fake():
+    from torchrings.kernels import ring_constants
+
+    k, x, args = _ring_case(6, 10)
+    c = [*ring_constants(k), k.dt, k.mu]
+    xb, yb, sums, lam_rows, theta, v0, ref = args
+    with pytest.raises(ValueError, match="sums must be a CPU float32 tensor of shape"):
+        native.ring_step(xb, yb, sums[:, 1:], lam_rows, theta, v0, ref, 1, c)
+    with pytest.raises(ValueError, match="theta must be a CPU float32"):
+        native.ring_step(xb, yb, sums, lam_rows, theta.double(), v0, ref, 1, c)
+    with pytest.raises(ValueError, match="replicas = 4 equal blocks"):
+        native.ring_step(*args, 4, c)
+    with pytest.raises(ValueError, match="10 constants"):
+        native.ring_step(*args, 1, c[:8])
+    torch.library.opcheck(native.ring_step, (*args, 2, c))
+
+
+def test_a_bonded_term_added_to_ring_forces_turns_only_the_ring_step_off(monkeypatch,
+                                                                        caplog):
+    """A user who adds a bonded term to ``kernels.ring_forces`` keeps the C pair loop and
+    table build, and the step runs the edited torch ring forces (with a warning that
+    says why) instead of the C ring step without the term."""
+    from torchrings import kernels
+    from torchrings.integrate import fused_step
+
+    original = kernels.ring_forces
+
+    def ring_forces(xb, yb, fx, fy, n1, na, lam_rows, k):  # plus a made-up push along x
+        fx_all, fy_all = original(xb, yb, fx, fy, n1, na, lam_rows, k)
+        return fx_all + 0.5, fy_all
+
+    sim = _dense(N=40, steps=5)
+    s = sim.state
+    args = (s.positions, s.theta, torch.zeros(s.n_rings), sim.nlist.reference,
+            sim.step_pairs.tensors(), sim._lam_rows, sim._v0, sim._noise_r, sim._k)
+    before = fused_step(*args)[0]
+    monkeypatch.setattr(kernels, "ring_forces", ring_forces)
+    assert native._self_check() is None  # the pair loop and the build are unchanged
+    assert "kernels.ring_forces or integrate.euler_update changed" in native._ring_check()
+    monkeypatch.setattr(native, "_tried", False)
+    monkeypatch.setattr(native, "_loaded", False)
+    monkeypatch.setattr(native, "_ring_loaded", native._ring_loaded)  # restored after
+    with caplog.at_level("WARNING", logger="torchrings"):
+        assert native.load()
+    assert "native ring step not used" in caplog.text
+    assert native.active(s.positions) and not native.ring_active(s.positions)
+    push = fused_step(*args)[0] - before  # dt mu 0.5 along x, nothing along y
+    dt_mu = sim._k.dt * sim._k.mu
+    assert float((push[..., 0] - 0.5 * dt_mu).abs().max()) < 1e-3 * dt_mu
+    assert float(push[..., 1].abs().max()) < 1e-3 * dt_mu

@@ -18,8 +18,31 @@ from collections.abc import Callable
 
 import torch
 
+from . import native
 from .compile_options import compiled
-from .kernels import StepConstants, step_force_planes
+from .kernels import (
+    StepConstants,
+    native_table_sums,
+    padded_planes,
+    ring_constants,
+    step_force_planes,
+)
+from .step_table import StepPairs
+
+
+def euler_update(xx: torch.Tensor, yy: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor,
+                 theta: torch.Tensor, v0: torch.Tensor, reference: torch.Tensor,
+                 k: StepConstants, replicas: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """MODEL.md ("Dynamics"): ``r_i + dt (v0 n_j + mu F_i)`` ``(R, n, 2)`` from the planes
+    ``xx, yy, fx, fy`` ``(R, n)``, with each ring's heading ``n_j = (cos theta_j, sin
+    theta_j)`` and speed ``v0`` ``(R,)``; and the largest squared displacement from
+    ``reference`` of each of the ``replicas`` (equal contiguous blocks of rings), for
+    the rebuild check. :func:`torchrings.native.ring_step` mirrors it."""
+    nx = xx + k.dt * ((torch.cos(theta) * v0)[:, None] + k.mu * fx)
+    ny = yy + k.dt * ((torch.sin(theta) * v0)[:, None] + k.mu * fy)
+    x_new = torch.stack([nx, ny], dim=-1)
+    d = x_new - reference
+    return x_new, (d * d).sum(-1).reshape(replicas, -1).amax(1)
 
 
 def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
@@ -39,17 +62,23 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
         k: :func:`torchrings.kernels.step_constants`.
 
     ``d2`` is the largest squared displacement from ``reference`` of each of the
-    ``replicas`` (equal contiguous blocks of rings; ``(replicas,)``), for the rebuild
-    check, computed here so that it costs no extra pass and no sync.
+    ``replicas`` (``(replicas,)``, :func:`euler_update`), for the rebuild check, computed
+    here so that it costs no extra pass and no sync. Where
+    :func:`torchrings.native.ring_active` (float32 on AVX2 CPUs), the pair sums, the
+    forces and the move run in two C calls (:func:`torchrings.native.step_pair_sums`,
+    then :func:`torchrings.native.ring_step`), bit for bit this torch code compiled.
     """
-    xx, yy, fx, fy = step_force_planes(x, pairs, lam_rows, k)
-    nx = xx + k.dt * ((torch.cos(theta) * v0)[:, None] + k.mu * fx)
-    ny = yy + k.dt * ((torch.sin(theta) * v0)[:, None] + k.mu * fy)
-    x_new = torch.stack([nx, ny], dim=-1)
-    theta_new = theta + noise * xi
-    d = x_new - reference
-    d2 = (d * d).sum(-1).reshape(replicas, -1).amax(1)
-    return x_new, theta_new, d2
+    if native.ring_active(x):
+        n = x.shape[1]
+        xb, yb = padded_planes(x)
+        sp = pairs.tensors() if isinstance(pairs, StepPairs) else pairs
+        sums = native_table_sums(xb, yb, sp, n, k)
+        x_new, d2 = native.ring_step(xb, yb, sums, lam_rows, theta, v0, reference,
+                                     replicas, [*ring_constants(k), k.dt, k.mu])
+    else:
+        xx, yy, fx, fy = step_force_planes(x, pairs, lam_rows, k)
+        x_new, d2 = euler_update(xx, yy, fx, fy, theta, v0, reference, k, replicas)
+    return x_new, theta + noise * xi, d2
 
 
 def compiled_step() -> Callable:

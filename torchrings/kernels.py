@@ -14,8 +14,14 @@ both (``docs/adding_a_term.md``).
   same sums in C with hardware gathers, equal bit for bit to these compiled;
 - :func:`_eager_pairs`: the torch loop for the eager step (blocks of particles, in place),
   where the native one is not active;
-- :func:`step_force_planes`: pair loop, tension, wall, bonds and area; called by
-  :func:`torchrings.integrate.fused_step`.
+- :func:`ring_forces`: from the pair sums, the total force with the tension, wall,
+  bonds and area (:func:`ring_planes` the ring neighbours, :func:`ring_sum` each ring's
+  sum in a fixed order); where :func:`torchrings.native.active`, the step
+  (:func:`torchrings.integrate.fused_step`) runs it in C with the move
+  (:func:`torchrings.native.ring_step`), equal bit for bit to it compiled;
+- :func:`step_force_planes`: pair sums and :func:`ring_forces` on the
+  :func:`padded_planes` of the positions (the torch form of the step's forces, and the
+  public :func:`step_force`).
 - :func:`table_pair_energies`: the core and adhesion energies on the step table (the
   records' energies, :meth:`torchrings.simulation.Simulation.energy_terms`).
 
@@ -204,64 +210,54 @@ def _eager_pairs(xs: torch.Tensor, ys: torch.Tensor, sp: StepPairs, k: StepConst
     return f[0], f[1], n1, na
 
 
-def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
-                      lam_rows: torch.Tensor, k: StepConstants
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Total force of MODEL.md on positions ``x`` ``(R, n, 2)`` (the step's hot path), as
-    planes ``(x, y, F_x, F_y)``, each ``(R, n)`` (see :func:`step_force`).
+def ring_sum(t: torch.Tensor) -> torch.Tensor:
+    """Each ring's sum ``(R, 1)`` of ``t`` ``(R, n)``, in index order: ``((t_0 + t_1) +
+    t_2) + ...``. A fixed order, which :func:`torchrings.native.ring_step` repeats; a
+    reduction's order would be the compiler's (inductor's depends on its vector width)."""
+    s = t[:, :1]
+    for j in range(1, t.shape[1]):  # n - 1 adds of (R, 1) columns, unrolled when traced
+        s = s + t[:, j:j + 1]
+    return s
 
-    ``sp`` is :meth:`StepPairs.tensors` (all particles at once: the form for
-    ``torch.compile``) or a :class:`StepPairs` prepared with
-    :meth:`StepPairs.prepare_eager` (blocks of particles, so that the temporaries stay
-    in cache; where the native pair loop is active it takes the tensors instead, see
-    :func:`step_table_sums`). ``lam_rows`` ``(R, 3)`` is the tension row ``Lambda_{a1}, Lambda_{a2},
-    Lambda_{aM}`` of each ring.
 
-    The coordinates are copied once into contiguous planes laid out as
-    ``[n pad | P particles | sentinel | n pad]``: the pair gathers read them from the
-    particles on (the sentinel at index ``P``), and a ring neighbour ``i -/+ 1`` is an
-    affine shift of the same plane (``i + n - 1`` or ``i - n + 1`` at the ring's ends,
+def ring_planes(xb: torch.Tensor, R: int, n: int
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(x_i, x_{i-1}, x_{i+1})`` ``(R, n)`` of a padded plane ``xb`` ``[n pad | P
+    particles | sentinel | n pad]`` (:func:`padded_planes`): a ring neighbour is
+    an affine shift of the plane (``i + n - 1`` or ``i - n + 1`` at the ring's ends,
     chosen by a mask) rather than a ``torch.roll``, so that the compiled per-ring loop
-    vectorizes. The pads are never selected.
-    """
-    R, n, _ = x.shape
+    vectorizes. The pads are never selected."""
     P = R * n
-    pad = x.new_zeros(n)
-    sentinel = x.new_full((1,), SENTINEL_COORD)
-    xb = torch.cat([pad, x[..., 0].reshape(-1), sentinel, pad])
-    yb = torch.cat([pad, x[..., 1].reshape(-1), sentinel, pad])
-    xs, ys = xb[n:], yb[n:]  # (P + 1 + n,): particle i at i, the sentinel at P
-    if isinstance(sp, StepPairs) and not native.active(x):  # eager torch: blocks, levels
-        if sp.blocks is None:
-            raise ValueError("step_force_planes: the eager torch loop needs the table's "
-                             "blocks (StepPairs.prepare_eager)")
-        fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
-    else:  # all at once (the form for torch.compile): main, then the overflow levels
-        if isinstance(sp, StepPairs):
-            sp = sp.tensors()
-        if native.active(xs):  # the whole table in one C call, the same sums
-            out = native.step_pair_sums(xs, ys, sp[0], list(sp[1::3]), list(sp[2::3]),
-                                        list(sp[3::3]), native_constants(k))
-            fx, fy, n1, na = out[0], out[1], out[2], out[3]
-        else:
-            fx, fy, n1, na = step_table_sums(xs, ys, sp, k)
-    fx, fy, n1, na = fx.view(R, n), fy.view(R, n), n1.view(R, n), na.view(R, n)
 
-    def shifted(plane: torch.Tensor, offset: int) -> torch.Tensor:  # plane[i + offset]
-        return plane[n + offset:n + offset + P].view(R, n)
+    def shifted(offset: int) -> torch.Tensor:  # plane[i + offset]
+        return xb[n + offset:n + offset + P].view(R, n)
 
-    pos = torch.arange(n, device=x.device)
+    pos = torch.arange(n, device=xb.device)
     first, last = (pos == 0)[None, :], (pos == n - 1)[None, :]
-    xx, yy = shifted(xb, 0), shifted(yb, 0)
-    xp = torch.where(first, shifted(xb, n - 1), shifted(xb, -1))  # particle i - 1
-    yp = torch.where(first, shifted(yb, n - 1), shifted(yb, -1))
-    xn = torch.where(last, shifted(xb, 1 - n), shifted(xb, 1))  # particle i + 1
-    yn = torch.where(last, shifted(yb, 1 - n), shifted(yb, 1))
+    return (shifted(0), torch.where(first, shifted(n - 1), shifted(-1)),
+            torch.where(last, shifted(1 - n), shifted(1)))
+
+
+def ring_forces(xb: torch.Tensor, yb: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor,
+                n1: torch.Tensor, na: torch.Tensor, lam_rows: torch.Tensor,
+                k: StepConstants) -> tuple[torch.Tensor, torch.Tensor]:
+    """The total force ``(F_x, F_y)``, each ``(R, n)``, from the pair sums ``fx, fy, n1,
+    na`` ``(R, n)`` (:func:`pair_block`): the core and adhesion forces, the wall, the
+    contact-averaged tension, the perimeter and tension along the bonds, and the area
+    term of MODEL.md ("Energy", "Tension"). ``xb, yb``: the padded planes of
+    :func:`step_force_planes`.
+
+    :func:`torchrings.native.ring_step` computes the same, operation by operation, in
+    the step (the C mirrors this function: :data:`torchrings.native.MIRRORED`).
+    """
+    R, n = fx.shape
+    xx, xp, xn = ring_planes(xb, R, n)
+    yy, yp, yn = ring_planes(yb, R, n)
     fpx = -k.inv_sigma * fx  # F_i = sum (eps/sigma)(1/r - 1/sigma)(x_i - x_k)
     fpy = -k.inv_sigma * fy
     # wall and the contact-averaged tension
     rn = torch.sqrt(xx * xx + yy * yy)
-    wall = (k.R0 - rn <= k.wall_band).to(x.dtype)
+    wall = (k.R0 - rn <= k.wall_band).to(xb.dtype)
     total = n1 * lam_rows[:, 0:1] + (na - n1) * lam_rows[:, 1:2] + wall * lam_rows[:, 2:3]
     count = na + wall
     lam = torch.where(count > 0, total / count.clamp(min=1.0), 0.0)
@@ -281,11 +277,75 @@ def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
     cn = k.eps_P_l0 * (length_n * k.inv_l0 - 1.0) + lam
     cs = k.eps_P_l0 * (length * k.inv_l0 - 1.0) + lam
     # area: F = -(eps_A/A0)(A/A0 - 1) grad A
-    area = 0.5 * (xx * yn - xn * yy).sum(1, keepdim=True)
+    area = 0.5 * ring_sum(xx * yn - xn * yy)
     ga = (-0.5 * k.eps_A_A0) * (area * k.inv_A0 - 1.0)
     fx_all = fpx + cn * uxn - cs * ux + ga * (yn - yp) + wf * xx
     fy_all = fpy + cn * uyn - cs * uy + ga * (xp - xn) + wf * yy
-    return xx, yy, fx_all, fy_all
+    return fx_all, fy_all
+
+
+def ring_constants(k: StepConstants) -> list[float]:
+    """The constants of :func:`ring_forces` in :func:`torchrings.native.ring_step`'s
+    order (each as :func:`ring_forces` uses it, so rounded to float32 alike)."""
+    return [-k.inv_sigma, k.R0, k.wall_band, -k.wall_stiffness, k.eps_P_l0, k.inv_l0,
+            -0.5 * k.eps_A_A0, k.inv_A0]
+
+
+def padded_planes(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The coordinates of ``x`` ``(R, n, 2)`` as two contiguous planes ``(P + 2 n + 1,)``
+    laid out as ``[n pad | P particles | sentinel | n pad]``: the pair gathers read them
+    from the particles on (the sentinel at index ``P``), and :func:`ring_planes` the ring
+    neighbours as shifts of the same plane."""
+    n = x.shape[1]
+    pad = x.new_zeros(n)
+    sentinel = x.new_full((1,), SENTINEL_COORD)
+    return (torch.cat([pad, x[..., 0].reshape(-1), sentinel, pad]),
+            torch.cat([pad, x[..., 1].reshape(-1), sentinel, pad]))
+
+
+def native_table_sums(xb: torch.Tensor, yb: torch.Tensor, sp: tuple[torch.Tensor, ...],
+                      n: int, k: StepConstants) -> torch.Tensor:
+    """:func:`step_table_sums` ``(4, P)`` of the padded planes by
+    :func:`torchrings.native.step_pair_sums` (where :func:`torchrings.native.active`)."""
+    xs, ys = xb[n:], yb[n:]  # particle i at i, the sentinel at P
+    return native.step_pair_sums(xs, ys, sp[0], list(sp[1::3]), list(sp[2::3]),
+                                 list(sp[3::3]), native_constants(k))
+
+
+def step_force_planes(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,
+                      lam_rows: torch.Tensor, k: StepConstants
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Total force of MODEL.md on positions ``x`` ``(R, n, 2)``, as planes ``(x, y, F_x,
+    F_y)``, each ``(R, n)`` (see :func:`step_force`): the pair sums over the step table,
+    then :func:`ring_forces`.
+
+    ``sp`` is :meth:`StepPairs.tensors` (all particles at once: the form for
+    ``torch.compile``) or a :class:`StepPairs` prepared with
+    :meth:`StepPairs.prepare_eager` (blocks of particles, so that the temporaries stay
+    in cache; where the native pair loop is active it takes the tensors instead:
+    :func:`native_table_sums`). ``lam_rows`` ``(R, 3)`` is the tension row
+    ``Lambda_{a1}, Lambda_{a2}, Lambda_{aM}`` of each ring. The step itself
+    (:func:`torchrings.integrate.fused_step`) runs this, or, where
+    :func:`torchrings.native.active`, the same in C.
+    """
+    R, n, _ = x.shape
+    P = R * n
+    xb, yb = padded_planes(x)
+    xs, ys = xb[n:], yb[n:]  # (P + 1 + n,): particle i at i, the sentinel at P
+    if native.active(xs):  # the whole table in one C call, the same sums
+        sums = native_table_sums(xb, yb, sp.tensors() if isinstance(sp, StepPairs) else sp,
+                                 n, k)
+        fx, fy, n1, na = sums[0], sums[1], sums[2], sums[3]
+    elif isinstance(sp, StepPairs):  # eager torch: blocks, levels
+        if sp.blocks is None:
+            raise ValueError("step_force_planes: the eager torch loop needs the table's "
+                             "blocks (StepPairs.prepare_eager)")
+        fx, fy, n1, na = _eager_pairs(xs, ys, sp, k)
+    else:  # all at once (the form for torch.compile): main, then the overflow levels
+        fx, fy, n1, na = step_table_sums(xs, ys, sp, k)
+    fx_all, fy_all = ring_forces(xb, yb, fx.view(R, n), fy.view(R, n), n1.view(R, n),
+                                 na.view(R, n), lam_rows, k)
+    return xs[:P].view(R, n), ys[:P].view(R, n), fx_all, fy_all
 
 
 def step_force(x: torch.Tensor, sp: tuple[torch.Tensor, ...] | StepPairs,

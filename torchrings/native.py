@@ -75,6 +75,7 @@ log = logging.getLogger("torchrings")
 SOURCE = r"""
 #include <immintrin.h>
 #include <math.h>
+#include <omp.h>
 #include <stdint.h>
 #include <stdlib.h>
 
@@ -806,6 +807,218 @@ void splice_level(const int32_t* old, int64_t q_old, const int64_t* old_slot,
     }
   }
 }
+/* The rest of the step after the pair sums, in C: kernels.ring_forces (the forces along
+   the rings, from the wall and of the area term) and integrate.euler_update (the
+   Euler-Maruyama move and each replica's largest squared displacement from the list's
+   reference positions), operation by operation as the torch code computes them and
+   inductor compiles them (the same IEEE operations in the same order, no FMA
+   contraction, its NaN-propagating maximum; cosf and sinf are the C library's, as in
+   inductor's code). xs, ys point at particle 0 of the padded planes [n pad | P particles
+   | sentinel | n pad], so xs[i - n .. i + n] may be read for every particle i; sums
+   (4, P) are step_pair_sums'. 8 particles a vector in flat order (lanes may span rings);
+   each thread takes a contiguous share of the vectors. Pass 1, ring by ring: the area
+   term ga (the sum of x_i y_{i+1} - x_{i+1} y_i in kernels.ring_sum's order) and the
+   heading v0 (cos theta, sin theta); pass 2: the forces and the move. A ring's values
+   are broadcast (rings of n >= 8: a vector spans at most two) or gathered.
+   c: -1/sigma, R0, wall band, -wall stiffness, eps_P/l0, 1/l0, -eps_A/(2 A0), 1/A0, dt,
+   mu. scratch: 3 R + threads * replicas floats. x_new, reference: (P, 2) interleaved;
+   d2: (replicas,). */
+static inline __m256 max_nan(__m256 a, __m256 b) {
+  return _mm256_or_ps(_mm256_max_ps(a, b), _mm256_cmp_ps(a, b, _CMP_UNORD_Q));
+}
+
+static inline float max_nan_1(float a, float b) {
+  return (a != a || b != b) ? NAN : (a > b ? a : b);
+}
+
+typedef struct {  /* the lanes of the vector at particle i: valid, ring (r0 + q), ends */
+  __m256i valid, ring;
+  __m256 first, last, next;  /* next: lanes of ring r0 + 1 */
+} ring_lanes;
+
+static inline ring_lanes lanes_at(int64_t i, int64_t P, int64_t n, int64_t r0, int64_t j0) {
+  const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  const __m256i jl = _mm256_add_epi32(_mm256_set1_epi32((int)j0), lane);
+  __m256i q = _mm256_setzero_si256();  /* the ring ends lane l passes: j0 + 7 < n + 8 */
+  for (int64_t e = n; e < j0 + 8; e += n)
+    q = _mm256_sub_epi32(q, _mm256_cmpgt_epi32(jl, _mm256_set1_epi32((int)(e - 1))));
+  const __m256i place = _mm256_sub_epi32(jl, _mm256_mullo_epi32(q, _mm256_set1_epi32((int)n)));
+  ring_lanes l;
+  l.valid = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(P - i)), lane);
+  l.ring = _mm256_add_epi32(_mm256_set1_epi32((int)r0), q);
+  l.first = _mm256_castsi256_ps(_mm256_cmpeq_epi32(place, _mm256_setzero_si256()));
+  l.last = _mm256_castsi256_ps(_mm256_cmpeq_epi32(place, _mm256_set1_epi32((int)(n - 1))));
+  l.next = _mm256_castsi256_ps(_mm256_cmpeq_epi32(q, _mm256_set1_epi32(1)));
+  return l;
+}
+
+/* v[ring of each lane * stride]: two broadcasts where the vector spans at most two rings */
+static inline __m256 per_ring(const float* v, int64_t stride, const ring_lanes* l, int64_t n,
+                              int64_t r0, int64_t R) {
+  if (n >= 8) {
+    const int64_t r1 = r0 + 1 < R ? r0 + 1 : r0;
+    return _mm256_blendv_ps(_mm256_set1_ps(v[r0 * stride]), _mm256_set1_ps(v[r1 * stride]),
+                            l->next);
+  }
+  return _mm256_mask_i32gather_ps(_mm256_setzero_ps(), v,
+                                  _mm256_mullo_epi32(l->ring, _mm256_set1_epi32((int)stride)),
+                                  _mm256_castsi256_ps(l->valid), 4);
+}
+
+void ring_step(const float* xs, const float* ys, const float* sums, const float* lam_rows,
+               const float* theta, const float* v0, const float* reference, int64_t R,
+               int64_t n, int64_t replicas, const float* c, int64_t threads, float* scratch,
+               float* x_new, float* d2) {
+  const int64_t P = R * n, nvec = (P + 7) / 8, span = P / replicas;
+  const float neg_inv_s = c[0], R0 = c[1], band = c[2], neg_ws = c[3], eps_P_l0 = c[4],
+              inv_l0 = c[5], c_ga = c[6], inv_A0 = c[7], dt = c[8], mu = c[9];
+  float* ga = scratch;
+  float* hx = scratch + R;
+  float* hy = scratch + 2 * R;
+  float* worst = scratch + 3 * R;  /* [thread][replica] */
+#pragma omp parallel if (threads > 1) num_threads(threads)
+  {
+#pragma omp for schedule(static)
+    for (int64_t r = 0; r < R; ++r) {  /* pass 1 */
+      const float* x = xs + r * n;
+      const float* y = ys + r * n;
+      float s = x[0] * y[1] - x[1] * y[0];
+      for (int64_t j = 1; j < n - 1; ++j) s = s + (x[j] * y[j + 1] - x[j + 1] * y[j]);
+      s = s + (x[n - 1] * y[0] - x[0] * y[n - 1]);
+      ga[r] = c_ga * ((0.5f * s) * inv_A0 - 1.0f);
+      hx[r] = cosf(theta[r]) * v0[r];
+      hy[r] = sinf(theta[r]) * v0[r];
+    }
+    const int nt = omp_get_num_threads(), tid = omp_get_thread_num();
+    const int64_t v_lo = nvec * tid / nt, v_hi = nvec * (tid + 1) / nt;
+    int64_t r0 = 8 * v_lo / n, j0 = 8 * v_lo % n;  /* ring and place of lane 0 */
+    int64_t rep = 8 * v_lo / span, end = (rep + 1) * span;  /* replica of lane 0, its end */
+    float* mine = worst + tid * replicas;
+    for (int64_t b = 0; b < replicas; ++b) mine[b] = 0.0f;
+    const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+    const __m256i pair_lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    __m256 acc = zero;  /* the largest d2 of replica rep so far */
+    for (int64_t v = v_lo; v < v_hi; ++v) {  /* pass 2 */
+      const int64_t i = 8 * v;
+      const ring_lanes l = lanes_at(i, P, n, r0, j0);
+      const __m256i valid = l.valid;
+      const __m256 xx = _mm256_maskload_ps(xs + i, valid);
+      const __m256 yy = _mm256_maskload_ps(ys + i, valid);
+      const __m256 xp = _mm256_blendv_ps(_mm256_maskload_ps(xs + i - 1, valid),
+                                         _mm256_maskload_ps(xs + i + n - 1, valid), l.first);
+      const __m256 yp = _mm256_blendv_ps(_mm256_maskload_ps(ys + i - 1, valid),
+                                         _mm256_maskload_ps(ys + i + n - 1, valid), l.first);
+      const __m256 xn = _mm256_blendv_ps(_mm256_maskload_ps(xs + i + 1, valid),
+                                         _mm256_maskload_ps(xs + i + 1 - n, valid), l.last);
+      const __m256 yn = _mm256_blendv_ps(_mm256_maskload_ps(ys + i + 1, valid),
+                                         _mm256_maskload_ps(ys + i + 1 - n, valid), l.last);
+      const __m256 vis = _mm256_set1_ps(neg_inv_s);
+      const __m256 fpx = _mm256_mul_ps(vis, _mm256_maskload_ps(sums + i, valid));
+      const __m256 fpy = _mm256_mul_ps(vis, _mm256_maskload_ps(sums + P + i, valid));
+      const __m256 n1 = _mm256_maskload_ps(sums + 2 * P + i, valid);
+      const __m256 na = _mm256_maskload_ps(sums + 3 * P + i, valid);
+      /* wall and the contact-averaged tension */
+      const __m256 rn = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(xx, xx),
+                                                     _mm256_mul_ps(yy, yy)));
+      const __m256 wall = _mm256_and_ps(_mm256_cmp_ps(_mm256_sub_ps(_mm256_set1_ps(R0), rn),
+                                                      _mm256_set1_ps(band), _CMP_LE_OQ), one);
+      const __m256 L0 = per_ring(lam_rows, 3, &l, n, r0, R);
+      const __m256 L1 = per_ring(lam_rows + 1, 3, &l, n, r0, R);
+      const __m256 L2 = per_ring(lam_rows + 2, 3, &l, n, r0, R);
+      const __m256 total = _mm256_add_ps(
+          _mm256_add_ps(_mm256_mul_ps(n1, L0), _mm256_mul_ps(_mm256_sub_ps(na, n1), L1)),
+          _mm256_mul_ps(wall, L2));
+      const __m256 count = _mm256_add_ps(na, wall);
+      const __m256 lam = _mm256_blendv_ps(zero, _mm256_div_ps(total, max_nan(count, one)),
+                                          _mm256_cmp_ps(count, zero, _CMP_GT_OQ));
+      const __m256 wf = _mm256_div_ps(
+          _mm256_mul_ps(_mm256_set1_ps(neg_ws),
+                        max_nan(_mm256_sub_ps(rn, _mm256_set1_ps(R0)), zero)),
+          max_nan(rn, _mm256_set1_ps(1e-30f)));
+      /* bonds: perimeter + tension */
+      const __m256 bx = _mm256_sub_ps(xx, xp), by = _mm256_sub_ps(yy, yp);
+      const __m256 length = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(bx, bx),
+                                                         _mm256_mul_ps(by, by)));
+      const __m256 ux = _mm256_div_ps(bx, length), uy = _mm256_div_ps(by, length);
+      const __m256 bxn = _mm256_sub_ps(xn, xx), byn = _mm256_sub_ps(yn, yy);
+      const __m256 length_n = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(bxn, bxn),
+                                                           _mm256_mul_ps(byn, byn)));
+      const __m256 uxn = _mm256_div_ps(bxn, length_n), uyn = _mm256_div_ps(byn, length_n);
+      const __m256 vP = _mm256_set1_ps(eps_P_l0), vl0 = _mm256_set1_ps(inv_l0);
+      const __m256 cn = _mm256_add_ps(
+          _mm256_mul_ps(vP, _mm256_sub_ps(_mm256_mul_ps(length_n, vl0), one)), lam);
+      const __m256 cs = _mm256_add_ps(
+          _mm256_mul_ps(vP, _mm256_sub_ps(_mm256_mul_ps(length, vl0), one)), lam);
+      /* the area term */
+      const __m256 g = per_ring(ga, 1, &l, n, r0, R);
+      const __m256 fx = _mm256_add_ps(
+          _mm256_add_ps(_mm256_sub_ps(_mm256_add_ps(fpx, _mm256_mul_ps(cn, uxn)),
+                                      _mm256_mul_ps(cs, ux)),
+                        _mm256_mul_ps(g, _mm256_sub_ps(yn, yp))),
+          _mm256_mul_ps(wf, xx));
+      const __m256 fy = _mm256_add_ps(
+          _mm256_add_ps(_mm256_sub_ps(_mm256_add_ps(fpy, _mm256_mul_ps(cn, uyn)),
+                                      _mm256_mul_ps(cs, uy)),
+                        _mm256_mul_ps(g, _mm256_sub_ps(xp, xn))),
+          _mm256_mul_ps(wf, yy));
+      /* the move: x + dt (v0 n + mu F) */
+      const __m256 vdt = _mm256_set1_ps(dt), vmu = _mm256_set1_ps(mu);
+      const __m256 nx = _mm256_add_ps(xx, _mm256_mul_ps(_mm256_add_ps(
+          per_ring(hx, 1, &l, n, r0, R), _mm256_mul_ps(fx, vmu)), vdt));
+      const __m256 ny = _mm256_add_ps(yy, _mm256_mul_ps(_mm256_add_ps(
+          per_ring(hy, 1, &l, n, r0, R), _mm256_mul_ps(fy, vmu)), vdt));
+      const __m256 lo = _mm256_unpacklo_ps(nx, ny), hi = _mm256_unpackhi_ps(nx, ny);
+      const __m256 a = _mm256_permute2f128_ps(lo, hi, 0x20);  /* particles 0-3, (x, y) */
+      const __m256 b = _mm256_permute2f128_ps(lo, hi, 0x31);  /* particles 4-7 */
+      const int64_t m = P - i < 8 ? P - i : 8;
+      const __m256i va = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(2 * m)), pair_lane);
+      const __m256i vb = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(2 * m - 8)), pair_lane);
+      _mm256_maskstore_ps(x_new + 2 * i, va, a);
+      _mm256_maskstore_ps(x_new + 2 * i + 8, vb, b);
+      /* d2 = |x_new - reference|^2, largest per replica */
+      const __m256 ra = _mm256_maskload_ps(reference + 2 * i, va);
+      const __m256 rb = _mm256_maskload_ps(reference + 2 * i + 8, vb);
+      const __m256 rx = _mm256_castpd_ps(_mm256_permute4x64_pd(
+          _mm256_castps_pd(_mm256_shuffle_ps(ra, rb, 0x88)), 0xD8));
+      const __m256 ry = _mm256_castpd_ps(_mm256_permute4x64_pd(
+          _mm256_castps_pd(_mm256_shuffle_ps(ra, rb, 0xDD)), 0xD8));
+      const __m256 dx = _mm256_sub_ps(nx, rx), dy = _mm256_sub_ps(ny, ry);
+      const __m256 dd = _mm256_and_ps(_mm256_castsi256_ps(valid), _mm256_add_ps(
+          _mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)));
+      if (i + 8 <= end) {
+        acc = max_nan(acc, dd);
+      } else {  /* the last vector, or one that reaches into the next replica(s) */
+        float lanes_dd[8];
+        _mm256_storeu_ps(lanes_dd, dd);
+        float w = 0.0f;
+        for (int k = 0; k < 8; ++k) w = max_nan_1(w, ((float*)&acc)[k]);
+        for (int64_t k = 0; k < m; ++k) {
+          for (; i + k >= end; end += span) {
+            mine[rep] = max_nan_1(mine[rep], w);
+            w = 0.0f;
+            ++rep;
+          }
+          w = max_nan_1(w, lanes_dd[k]);
+        }
+        mine[rep] = max_nan_1(mine[rep], w);
+        acc = zero;
+      }
+      for (j0 += 8; j0 >= n; j0 -= n) ++r0;
+    }
+    if (v_hi > v_lo && rep < replicas) {
+      float w = 0.0f;
+      for (int k = 0; k < 8; ++k) w = max_nan_1(w, ((float*)&acc)[k]);
+      mine[rep] = max_nan_1(mine[rep], w);
+    }
+#pragma omp barrier
+#pragma omp single
+    for (int64_t b = 0; b < replicas; ++b) {
+      float w = worst[b];
+      for (int t = 1; t < nt; ++t) w = max_nan_1(w, worst[t * replicas + b]);
+      d2[b] = w;
+    }
+  }
+}
 """
 
 #: Compiler flags: AVX2 (no ``-march=native``, so that a cache folder shared by the
@@ -822,11 +1035,14 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-s
 #: (:func:`torchrings.step_table._candidates`, ``_count_pass``, ``_pop_lowest``,
 #: ``_fill_pass``: the keep rule, the counts, the slot order; the cell sort and stencil
 #: runs, :func:`torchrings.neighbors.cell_sort` and :func:`~torchrings.neighbors.stencil_runs`,
-#: with the cells of :func:`~torchrings.neighbors.cell_ids` and their grid).
-#: A term added to ``pair_block`` changes it, and :func:`load` then keeps the torch code
-#: (with a warning) until the C has the term too and this line the new value: so a new
-#: pair term is never silently left out of the step.
-MIRRORED = "c5a9c47558ecea63:f1429b4c98f32258:957d881b870f4d4a"
+#: with the cells of :func:`~torchrings.neighbors.cell_ids` and their grid), and the forces
+#: along the rings and the move (:func:`torchrings.kernels.ring_forces`,
+#: :func:`~torchrings.kernels.ring_sum`, :func:`~torchrings.kernels.ring_planes`,
+#: :func:`~torchrings.kernels.ring_constants`, :func:`torchrings.integrate.euler_update`).
+#: A term added to ``pair_block`` or ``ring_forces`` changes it, and :func:`load` then
+#: keeps the torch code (with a warning) until the C has the term too and this line the
+#: new value: so a new term is never silently left out of the step.
+MIRRORED = "c5a9c47558ecea63:f1429b4c98f32258:957d881b870f4d4a:dca679b76020ccdf"
 
 #: The float32 count pass: ``"runs"`` (one particle at a time, the candidates of each of
 #: its stencil runs 8 a vector: contiguous loads, no gathers; ``benchmarks/RESULTS.md``,
@@ -845,6 +1061,7 @@ _lib: ctypes.CDLL | None = None
 _tried = False
 #: Plain flags (``torch.compile`` guards them when it traces :func:`active`).
 _loaded = False
+_ring_loaded = False
 _enabled = os.environ.get("TORCHRINGS_NATIVE", "1") != "0"
 
 
@@ -905,6 +1122,8 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
     vp, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.step_pair_sums.argtypes = [vp] * 3 + [i64] * 3 + [vp] * 5 + [f] * 6 + [i64, vp, vp]
     lib.step_pair_sums.restype = None
+    lib.ring_step.argtypes = [vp] * 7 + [i64] * 3 + [vp, i64, vp, vp, vp]
+    lib.ring_step.restype = None
     for name, real in (("table_count_f32", ctypes.c_float), ("table_count_f64", ctypes.c_double),
                        ("table_count_avx2", ctypes.c_float),
                        ("table_count_runs", ctypes.c_float)):
@@ -960,8 +1179,9 @@ def _tokens(fn: Callable) -> str:
 
 def fingerprint() -> str:
     """The fingerprint of the code the C loops mirror (see :data:`MIRRORED`): the pair
-    loop and the slot layout, then the table build's keep rule and slot order."""
-    from . import kernels
+    loop and the slot layout, the table build's keep rule and slot order, then the
+    forces along the rings."""
+    from . import integrate, kernels
     from . import neighbors as nb
     from . import step_table as st
 
@@ -975,7 +1195,9 @@ def fingerprint() -> str:
                      digest(st._candidates, st._count_pass, st._pop_lowest, st._fill_pass,
                             st.TAG_BIT, st.ROWS, nb.cell_sort, nb.stencil_runs, nb.cell_ids,
                             nb.cell_grid, nb.replica_tiles, nb.TILE_GAP,
-                            nb.CELLS_PER_CUTOFF)))
+                            nb.CELLS_PER_CUTOFF),
+                     digest(kernels.ring_forces, kernels.ring_sum, kernels.ring_planes,
+                            kernels.ring_constants, integrate.euler_update)))
 
 
 def _self_check() -> str | None:
@@ -990,7 +1212,7 @@ def _self_check() -> str | None:
         now = fingerprint()
     except (OSError, TypeError, SyntaxError) as err:  # no source to read
         return f"cannot read the torch pair loop's source ({err})"
-    if now != MIRRORED:
+    if now.split(":")[:3] != MIRRORED.split(":")[:3]:
         return (f"torchrings.kernels.pair_block, the slot codes or the table build's keep "
                 f"rule changed (fingerprint {now}, the C mirrors {MIRRORED}): add the change "
                 f"to native.SOURCE and set native.MIRRORED, or set TORCHRINGS_NATIVE=0")
@@ -1012,10 +1234,53 @@ def _self_check() -> str | None:
     return None
 
 
+def _ring_check() -> str | None:
+    """Why :func:`ring_step` may not be used, or None: the torch code it mirrors changed
+    (the last part of :data:`MIRRORED`), or it disagrees with
+    :func:`torchrings.kernels.ring_forces` and :func:`torchrings.integrate.euler_update`
+    on random rings of 3 and of 10, in 3 and 1 replicas (some particles past the wall,
+    without contacts and with both kinds)."""
+    from .forces import coefficients
+    from .integrate import euler_update
+    from .kernels import ring_constants, ring_forces, step_constants
+    from .params import ModelParams
+
+    try:
+        now = fingerprint()
+    except (OSError, TypeError, SyntaxError) as err:  # no source to read
+        return f"cannot read the torch ring forces' source ({err})"
+    if now.split(":")[3:] != MIRRORED.split(":")[3:]:
+        return (f"torchrings.kernels.ring_forces or integrate.euler_update changed "
+                f"(fingerprint {now}, the C mirrors {MIRRORED}): the step runs them in "
+                f"torch; add the change to native.SOURCE (ring_step) and set "
+                f"native.MIRRORED for the C's speed")
+    k = step_constants(coefficients(ModelParams(), 1, torch.device("cpu"), torch.float32))
+    gen = torch.Generator().manual_seed(1)
+    for R, n, B in ((6, 3, 3), (3, 10, 1)):
+        P = R * n
+        x = (torch.rand(R, n, 2, generator=gen) - 0.5) * (2.2 * k.R0)  # some past R0
+        xb, yb = (torch.cat([v.new_zeros(n), v, v.new_full((1,), 1e6), v.new_zeros(n)])
+                  for v in x.reshape(P, 2).T)
+        sums = torch.rand(4, P, generator=gen)
+        sums[2:] = torch.randint(0, 3, (2, P), generator=gen).sort(0).values.float()
+        lam_rows, theta, v0 = (torch.rand(R, 3, generator=gen), torch.rand(R, generator=gen),
+                               torch.rand(R, generator=gen))
+        ref = x + torch.rand(R, n, 2, generator=gen)
+        got = ring_step(xb, yb, sums, lam_rows, theta, v0, ref, B,
+                        [*ring_constants(k), k.dt, k.mu])
+        f = ring_forces(xb, yb, *(v.view(R, n) for v in sums), lam_rows, k)
+        want = euler_update(x[..., 0], x[..., 1], *f, theta, v0, ref, k, B)
+        err = max(float((g - w).abs().max() / w.abs().max().clamp(min=1.0))
+                  for g, w in zip(got, want, strict=True))
+        if not err <= 1e-5:
+            return f"the C ring step disagrees with the torch one (error {err:.2e})"
+    return None
+
+
 def load() -> bool:
     """Build and load the kernel if this CPU can run it (once per process); whether it is
     loaded. A failed build is logged once and the step keeps inductor's loop."""
-    global _lib, _tried, _loaded
+    global _lib, _tried, _loaded, _ring_loaded
     if not _tried and _enabled:
         _tried = True
         if cpu_has_avx2():
@@ -1027,6 +1292,10 @@ def load() -> bool:
             if why is not None:
                 log.warning("native pair loop not used: %s", why)
             _loaded = _lib is not None and why is None
+            ring_why = _ring_check() if _loaded else None
+            if ring_why is not None:
+                log.warning("native ring step not used: %s", ring_why)
+            _ring_loaded = _loaded and ring_why is None
     return _loaded
 
 
@@ -1035,6 +1304,13 @@ def active(x: torch.Tensor) -> bool:
     (:func:`load`), enabled, float32, CPU. Read while ``torch.compile`` traces the step,
     so a change recompiles it (dynamo guards the flags)."""
     return _enabled and _loaded and x.dtype == torch.float32 and x.device.type == "cpu"
+
+
+def ring_active(x: torch.Tensor) -> bool:
+    """Whether the step after the pair sums on tensors like ``x`` runs :func:`ring_step`:
+    :func:`active`, and the ring code it mirrors unchanged (:func:`load` checks it).
+    Read while ``torch.compile`` traces the step, as :func:`active` is."""
+    return active(x) and _ring_loaded
 
 
 def pair_loop_name(x: torch.Tensor) -> str:
@@ -1158,6 +1434,60 @@ def _step_pair_sums_fake(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
                          tables: list[torch.Tensor], rows: list[torch.Tensor],
                          slots: list[torch.Tensor], constants: list[float]) -> torch.Tensor:
     return xs.new_empty(4, main.shape[1])
+
+
+@torch.library.custom_op(f"{OP_NAMESPACE}::ring_step", mutates_args=())
+def ring_step(xb: torch.Tensor, yb: torch.Tensor, sums: torch.Tensor,
+              lam_rows: torch.Tensor, theta: torch.Tensor, v0: torch.Tensor,
+              reference: torch.Tensor, replicas: int, constants: list[float]
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The step after the pair sums, in C: :func:`torchrings.kernels.ring_forces` and
+    :func:`torchrings.integrate.euler_update`, bit for bit the compiled torch code's.
+    Returns the new positions ``(R, n, 2)`` and each replica's largest squared
+    displacement from ``reference`` ``(replicas,)``.
+
+    ``xb, yb``: the padded float32 planes ``(P + 2 n + 1,)`` of
+    :func:`torchrings.kernels.padded_planes`; ``sums``: ``(4, P)``
+    (:func:`step_pair_sums`); ``lam_rows`` ``(R, 3)``, ``theta`` and ``v0`` ``(R,)``: each
+    ring's tension row, polarity and speed; ``reference``: ``(R, n, 2)`` the positions of
+    the last list build; ``constants``: :func:`torchrings.kernels.ring_constants`, then
+    ``dt, mu``.
+    """
+    _kernel("ring_step")
+    R, n, _ = reference.shape
+    P = R * n
+    if n < 2 or replicas < 1 or R % replicas:
+        raise ValueError(f"ring_step: rings of n = {n} >= 2, in replicas = {replicas} "
+                         f"equal blocks of the R = {R} rings")
+    for name, t, shape in (("xb", xb, (P + 2 * n + 1,)), ("yb", yb, (P + 2 * n + 1,)),
+                           ("sums", sums, (4, P)), ("lam_rows", lam_rows, (R, 3)),
+                           ("theta", theta, (R,)), ("v0", v0, (R,)),
+                           ("reference", reference, (R, n, 2))):
+        if t.dtype != torch.float32 or t.device.type != "cpu" or tuple(t.shape) != shape:
+            raise ValueError(f"ring_step: {name} must be a CPU float32 tensor of shape "
+                             f"{shape}, got {t.dtype} {tuple(t.shape)} on {t.device}")
+    if len(constants) != 10:
+        raise ValueError(f"ring_step: 10 constants (kernels.ring_constants, dt, mu), got "
+                         f"{len(constants)}")
+    args = [t.contiguous() for t in (xb, yb, sums, lam_rows, theta, v0, reference)]
+    threads = torch.get_num_threads()
+    x_new = torch.empty(R, n, 2, dtype=torch.float32)
+    d2 = torch.empty(replicas, dtype=torch.float32)
+    scratch = torch.empty(3 * R + threads * replicas, dtype=torch.float32)
+    ptrs = [t.data_ptr() for t in args]
+    ptrs[0] += 4 * n  # particle 0 of the padded planes
+    ptrs[1] += 4 * n
+    _lib.ring_step(*ptrs, R, n, replicas, _array(ctypes.c_float, constants), threads,
+                   scratch.data_ptr(), x_new.data_ptr(), d2.data_ptr())
+    return x_new, d2
+
+
+@ring_step.register_fake
+def _ring_step_fake(xb: torch.Tensor, yb: torch.Tensor, sums: torch.Tensor,
+                    lam_rows: torch.Tensor, theta: torch.Tensor, v0: torch.Tensor,
+                    reference: torch.Tensor, replicas: int, constants: list[float]
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    return reference.new_empty(reference.shape), reference.new_empty(replicas)
 
 
 # ---------------------------------------------------------------------- the table build
