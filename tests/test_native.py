@@ -704,3 +704,56 @@ def test_a_bonded_term_added_to_ring_forces_turns_only_the_ring_step_off(monkeyp
     dt_mu = sim._k.dt * sim._k.mu
     assert float((push[..., 0] - 0.5 * dt_mu).abs().max()) < 1e-3 * dt_mu
     assert float(push[..., 1].abs().max()) < 1e-3 * dt_mu
+
+
+@pytest.mark.parametrize("replicas", [1, 3])
+def test_fused_step_equals_the_pair_sums_then_the_ring_step_bit_for_bit(replicas):
+    """The whole step in one C pass (``step_fused``: planes, the main table's and both
+    overflow levels' sums, their add-back, the ring forces and the move) gives
+    ``step_pair_sums`` then ``ring_step`` bit for bit, on a dense state whose particle
+    count is not a multiple of 8, in one and three replicas; and so does ``fused_step``
+    compiled (which calls it as a custom op) and eager (which calls it directly)."""
+    from torchrings.integrate import fused_step
+    from torchrings.kernels import (
+        native_constants,
+        native_table_sums,
+        padded_planes,
+        ring_constants,
+    )
+
+    p = ModelParams(N=35 * replicas, Lambda=10.0)
+    sim = _dense(N=35 * replicas)
+    s, k = sim.state, sim._k
+    assert s.n_particles % 8 != 0
+    sp = step_pairs(*_list_pairs(sim), s.n_particles, p.n, s.types, p.sigma + 1.0,
+                    (1, 2, 24, 2, 16), adapt=False)
+    t = sp.tensors()
+    assert len(t) == 7 and all(int((lv.slot < lv.table.shape[1]).sum()) > 0
+                               for lv in sp.levels)
+    ref = sim.nlist.reference
+    c = [*ring_constants(k), k.dt, k.mu]
+    xb, yb = padded_planes(s.positions)
+    sums = native_table_sums(xb, yb, t, p.n, k)
+    want = native.ring_step(xb, yb, sums, sim._lam_rows, s.theta, sim._v0, ref, replicas, c)
+    got = native.step_fused(s.positions, t[0], list(t[1::3]), list(t[2::3]), list(t[3::3]),
+                            native_constants(k), sim._lam_rows, s.theta, sim._v0, ref,
+                            replicas, c)
+    for a, b in zip(got, want, strict=True):
+        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
+    args = (s.positions, s.theta, torch.randn(s.n_rings), ref, t, sim._lam_rows, sim._v0,
+            sim._noise_r, k, replicas)
+    eager = fused_step(*args)
+    torch._dynamo.reset()
+    compiled = torch.compile(fused_step, dynamic=False)(*args)
+    assert torch.equal(eager[0], got[0]) and torch.equal(eager[2], got[1])
+    assert all(torch.equal(a, b) for a, b in zip(eager, compiled, strict=True))
+    torch.library.opcheck(native.step_fused, (s.positions, t[0], list(t[1::3]),
+                                              list(t[2::3]), list(t[3::3]),
+                                              native_constants(k), sim._lam_rows, s.theta,
+                                              sim._v0, ref, replicas, c))
+
+
+def _list_pairs(sim: tr.Simulation) -> tuple[torch.Tensor, ...]:
+    nl = sim.nlist
+    nl.ensure_pairs()
+    return nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group

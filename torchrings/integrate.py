@@ -22,8 +22,7 @@ from . import native
 from .compile_options import compiled
 from .kernels import (
     StepConstants,
-    native_table_sums,
-    padded_planes,
+    native_constants,
     ring_constants,
     step_force_planes,
 )
@@ -65,16 +64,16 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
     ``replicas`` (``(replicas,)``, :func:`euler_update`), for the rebuild check, computed
     here so that it costs no extra pass and no sync. Where
     :func:`torchrings.native.ring_active` (float32 on AVX2 CPUs), the pair sums, the
-    forces and the move run in two C calls (:func:`torchrings.native.step_pair_sums`,
-    then :func:`torchrings.native.ring_step`), bit for bit this torch code compiled.
+    forces and the move run in one C call (:func:`torchrings.native.step_fused`: the
+    pair sums of 8 particles, then their forces and move), bit for bit this torch code
+    compiled.
     """
     if native.ring_active(x):
-        n = x.shape[1]
-        xb, yb = padded_planes(x)
         sp = pairs.tensors() if isinstance(pairs, StepPairs) else pairs
-        sums = native_table_sums(xb, yb, sp, n, k)
-        x_new, d2 = native.ring_step(xb, yb, sums, lam_rows, theta, v0, reference,
-                                     replicas, [*ring_constants(k), k.dt, k.mu])
+        op = native.step_fused if torch.compiler.is_compiling() else native.step_fused_eager
+        x_new, d2 = op(x, sp[0], list(sp[1::3]), list(sp[2::3]), list(sp[3::3]),
+                       native_constants(k), lam_rows, theta, v0, reference, replicas,
+                       [*ring_constants(k), k.dt, k.mu])
     else:
         xx, yy, fx, fy = step_force_planes(x, pairs, lam_rows, k)
         x_new, d2 = euler_update(xx, yy, fx, fy, theta, v0, reference, k, replicas)
@@ -82,13 +81,22 @@ def fused_step(x: torch.Tensor, theta: torch.Tensor, xi: torch.Tensor,
 
 
 def compiled_step() -> Callable:
-    """``torch.compile(fused_step, dynamic=False)``, created once per process.
+    """``torch.compile(fused_step, dynamic=False)``, created once per process, behind a
+    check: where :func:`torchrings.native.ring_active`, the step is one C call and two
+    small torch ops, which run eagerly (the compiled graph's guards and wrappers cost
+    more than they save: ``benchmarks/RESULTS.md``, issue 19, fifteenth session; the
+    same result bit for bit).
 
-    Every :class:`Simulation` shares it, so a resumed or a second simulation of the same
-    shapes (particles, step-table layout, dtype, device) reuses the compiled code. The
-    overflow levels' shapes are dynamic (:func:`torchrings.step_table.mark_levels_dynamic`),
-    so their growth compiles nothing; a new layout (the main part's width ``K0``, the
-    number of levels) compiles once more (rare while the skin stays; an adaptive skin
-    changes it a bounded number of times).
+    Every :class:`Simulation` shares the compiled function, so a resumed or a second
+    simulation of the same shapes (particles, step-table layout, dtype, device) reuses the
+    compiled code. The overflow levels' shapes are dynamic
+    (:func:`torchrings.step_table.mark_levels_dynamic`), so their growth compiles nothing;
+    a new layout (the main part's width ``K0``, the number of levels) compiles once more
+    (rare while the skin stays; an adaptive skin changes it a bounded number of times).
     """
-    return compiled("step", fused_step)
+    step = compiled("step", fused_step)
+
+    def step_or_native(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, ...]:
+        return fused_step(x, *args) if native.ring_active(x) else step(x, *args)
+
+    return step_or_native

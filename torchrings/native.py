@@ -83,6 +83,48 @@ static inline float scalar_max(float a, float b) {
   return (a != a || b != b) ? NAN : (a > b ? a : b);
 }
 
+typedef struct { __m256 fx, fy, n1, na; } pair_lanes;
+
+/* The sums of 8 columns c .. c + 7 of one table (K slots a column, Q columns a row) whose
+   own coordinates are px, py. full: all 8 columns exist, else only the lanes of valid
+   (a last, partial vector: the others read slot 0 and are not used). */
+static inline __attribute__((always_inline)) pair_lanes pair_vec(
+    const float* xs, const float* ys, const int32_t* pk, int64_t K, int64_t Q, int64_t c,
+    __m256 px, __m256 py, __m256i valid, int full, float eps_c, float eps_adh, float inv_s,
+    float s2, float la2, float lL2) {
+  const __m256i mask = _mm256_set1_epi32(536870911);
+  const __m256 vs2 = _mm256_set1_ps(s2), vla2 = _mm256_set1_ps(la2);
+  const __m256 vlL2 = _mm256_set1_ps(lL2), veps_c = _mm256_set1_ps(eps_c);
+  const __m256 veps_adh = _mm256_set1_ps(eps_adh), vinv = _mm256_set1_ps(inv_s);
+  const __m256 tiny = _mm256_set1_ps(1e-30f), one = _mm256_set1_ps(1.0f);
+  const __m256i izero = _mm256_setzero_si256(), itwo = _mm256_set1_epi32(2);
+  __m256 a0 = _mm256_setzero_ps(), a1 = a0, a2 = a0, a3 = a0;
+  for (int64_t k = 0; k < K; ++k) {
+    __m256i p = full ? _mm256_loadu_si256((const __m256i*)(pk + k * Q + c))
+                     : _mm256_maskload_epi32(pk + k * Q + c, valid);
+    __m256i idx = _mm256_and_si256(p, mask);
+    __m256i code = _mm256_srai_epi32(p, 29);
+    __m256 gx = _mm256_sub_ps(_mm256_i32gather_ps(xs, idx, 4), px);
+    __m256 gy = _mm256_sub_ps(_mm256_i32gather_ps(ys, idx, 4), py);
+    __m256 r2 = _mm256_add_ps(_mm256_mul_ps(gx, gx), _mm256_mul_ps(gy, gy));
+    __m256 other = _mm256_castsi256_ps(_mm256_cmpgt_epi32(code, izero));
+    __m256 adh = _mm256_and_ps(other, _mm256_cmp_ps(r2, vla2, _CMP_LE_OQ));
+    __m256 w = _mm256_mul_ps(_mm256_and_ps(adh, one), veps_adh);
+    w = _mm256_blendv_ps(w, veps_c, _mm256_cmp_ps(r2, vs2, _CMP_LE_OQ));
+    __m256 rc = _mm256_or_ps(_mm256_max_ps(r2, tiny), _mm256_cmp_ps(r2, tiny, _CMP_UNORD_Q));
+    __m256 rs = _mm256_div_ps(one, _mm256_sqrt_ps(rc));
+    __m256 coef = _mm256_mul_ps(w, _mm256_sub_ps(rs, vinv));
+    a0 = _mm256_add_ps(a0, _mm256_mul_ps(coef, gx));
+    a1 = _mm256_add_ps(a1, _mm256_mul_ps(coef, gy));
+    __m256 cont = _mm256_and_ps(_mm256_and_ps(other, _mm256_cmp_ps(r2, vlL2, _CMP_LE_OQ)), one);
+    a2 = _mm256_add_ps(a2, cont);
+    __m256 t1 = _mm256_castsi256_ps(_mm256_cmpeq_epi32(code, itwo));
+    a3 = _mm256_add_ps(a3, _mm256_and_ps(t1, cont));
+  }
+  pair_lanes out = {a0, a1, a3, a2};
+  return out;
+}
+
 void pair_sums(const float* xs, const float* ys, const int32_t* pk, const int64_t* rows,
                int64_t K, int64_t Q, float eps_c, float eps_adh, float inv_s, float s2,
                float la2, float lL2, int64_t threads, float* out) {
@@ -94,12 +136,6 @@ void pair_sums(const float* xs, const float* ys, const int32_t* pk, const int64_
 #pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
   for (int64_t v = 0; v < nvec; ++v) {
     const int64_t c = 8 * v;
-    const __m256i mask = _mm256_set1_epi32(536870911);
-    const __m256 vs2 = _mm256_set1_ps(s2), vla2 = _mm256_set1_ps(la2);
-    const __m256 vlL2 = _mm256_set1_ps(lL2), veps_c = _mm256_set1_ps(eps_c);
-    const __m256 veps_adh = _mm256_set1_ps(eps_adh), vinv = _mm256_set1_ps(inv_s);
-    const __m256 tiny = _mm256_set1_ps(1e-30f), one = _mm256_set1_ps(1.0f);
-    const __m256i izero = _mm256_setzero_si256(), itwo = _mm256_set1_epi32(2);
     __m256 px, py;
     if (rows) {
       __m256i r = _mm256_setr_epi32((int)rows[c], (int)rows[c + 1], (int)rows[c + 2],
@@ -111,32 +147,12 @@ void pair_sums(const float* xs, const float* ys, const int32_t* pk, const int64_
       px = _mm256_loadu_ps(xs + c);
       py = _mm256_loadu_ps(ys + c);
     }
-    __m256 a0 = _mm256_setzero_ps(), a1 = a0, a2 = a0, a3 = a0;
-    for (int64_t k = 0; k < K; ++k) {
-      __m256i p = _mm256_loadu_si256((const __m256i*)(pk + k * Q + c));
-      __m256i idx = _mm256_and_si256(p, mask);
-      __m256i code = _mm256_srai_epi32(p, 29);
-      __m256 gx = _mm256_sub_ps(_mm256_i32gather_ps(xs, idx, 4), px);
-      __m256 gy = _mm256_sub_ps(_mm256_i32gather_ps(ys, idx, 4), py);
-      __m256 r2 = _mm256_add_ps(_mm256_mul_ps(gx, gx), _mm256_mul_ps(gy, gy));
-      __m256 other = _mm256_castsi256_ps(_mm256_cmpgt_epi32(code, izero));
-      __m256 adh = _mm256_and_ps(other, _mm256_cmp_ps(r2, vla2, _CMP_LE_OQ));
-      __m256 w = _mm256_mul_ps(_mm256_and_ps(adh, one), veps_adh);
-      w = _mm256_blendv_ps(w, veps_c, _mm256_cmp_ps(r2, vs2, _CMP_LE_OQ));
-      __m256 rc = _mm256_or_ps(_mm256_max_ps(r2, tiny), _mm256_cmp_ps(r2, tiny, _CMP_UNORD_Q));
-      __m256 rs = _mm256_div_ps(one, _mm256_sqrt_ps(rc));
-      __m256 coef = _mm256_mul_ps(w, _mm256_sub_ps(rs, vinv));
-      a0 = _mm256_add_ps(a0, _mm256_mul_ps(coef, gx));
-      a1 = _mm256_add_ps(a1, _mm256_mul_ps(coef, gy));
-      __m256 cont = _mm256_and_ps(_mm256_and_ps(other, _mm256_cmp_ps(r2, vlL2, _CMP_LE_OQ)), one);
-      a2 = _mm256_add_ps(a2, cont);
-      __m256 t1 = _mm256_castsi256_ps(_mm256_cmpeq_epi32(code, itwo));
-      a3 = _mm256_add_ps(a3, _mm256_and_ps(t1, cont));
-    }
-    _mm256_storeu_ps(fx + c, a0);
-    _mm256_storeu_ps(fy + c, a1);
-    _mm256_storeu_ps(n1 + c, a3);
-    _mm256_storeu_ps(na + c, a2);
+    const pair_lanes a = pair_vec(xs, ys, pk, K, Q, c, px, py, _mm256_set1_epi32(-1), 1,
+                                  eps_c, eps_adh, inv_s, s2, la2, lL2);
+    _mm256_storeu_ps(fx + c, a.fx);
+    _mm256_storeu_ps(fy + c, a.fy);
+    _mm256_storeu_ps(n1 + c, a.n1);
+    _mm256_storeu_ps(na + c, a.na);
   }
   for (int64_t c = 8 * nvec; c < Q; ++c) { /* the last columns, lane by lane */
     const int64_t own = rows ? rows[c] : c;
@@ -865,13 +881,170 @@ static inline __m256 per_ring(const float* v, int64_t stride, const ring_lanes* 
                                   _mm256_castsi256_ps(l->valid), 4);
 }
 
+/* Pass 1 of the ring step for ring r: its area term ga (the sum of x_i y_{i+1} -
+   x_{i+1} y_i in kernels.ring_sum's order) and its heading v0 (cos theta, sin theta). */
+static inline void ring_terms(const float* xs, const float* ys, const float* theta,
+                              const float* v0, int64_t r, int64_t n, float c_ga,
+                              float inv_A0, float* ga, float* hx, float* hy) {
+  const float* x = xs + r * n;
+  const float* y = ys + r * n;
+  float s = x[0] * y[1] - x[1] * y[0];
+  for (int64_t j = 1; j < n - 1; ++j) s = s + (x[j] * y[j + 1] - x[j + 1] * y[j]);
+  s = s + (x[n - 1] * y[0] - x[0] * y[n - 1]);
+  ga[r] = c_ga * ((0.5f * s) * inv_A0 - 1.0f);
+  hx[r] = cosf(theta[r]) * v0[r];
+  hy[r] = sinf(theta[r]) * v0[r];
+}
+
+typedef struct {  /* one thread's running largest d2: of replica rep (ends at particle
+                     end) so far in acc, per replica in mine */
+  __m256 acc;
+  int64_t rep, end, span;
+  float* mine;
+} worst_d2;
+
+/* Pass 2 of the ring step for the 8 particles at i (lanes l, sums s): the forces, the
+   move into x_new and their squared displacements into w. */
+static inline __attribute__((always_inline)) void ring_move(
+    const float* xs, const float* ys, pair_lanes s, const float* lam_rows,
+    const float* ga, const float* hx, const float* hy, const float* reference, int64_t i,
+    int64_t P, int64_t R, int64_t n, int64_t r0, const ring_lanes* l, const float* c,
+    float* x_new, worst_d2* w) {
+  const float neg_inv_s = c[0], R0 = c[1], band = c[2], neg_ws = c[3], eps_P_l0 = c[4],
+              inv_l0 = c[5], dt = c[8], mu = c[9];
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+  const __m256i valid = l->valid;
+  const __m256 xx = _mm256_maskload_ps(xs + i, valid);
+  const __m256 yy = _mm256_maskload_ps(ys + i, valid);
+  const __m256 xp = _mm256_blendv_ps(_mm256_maskload_ps(xs + i - 1, valid),
+                                     _mm256_maskload_ps(xs + i + n - 1, valid), l->first);
+  const __m256 yp = _mm256_blendv_ps(_mm256_maskload_ps(ys + i - 1, valid),
+                                     _mm256_maskload_ps(ys + i + n - 1, valid), l->first);
+  const __m256 xn = _mm256_blendv_ps(_mm256_maskload_ps(xs + i + 1, valid),
+                                     _mm256_maskload_ps(xs + i + 1 - n, valid), l->last);
+  const __m256 yn = _mm256_blendv_ps(_mm256_maskload_ps(ys + i + 1, valid),
+                                     _mm256_maskload_ps(ys + i + 1 - n, valid), l->last);
+  const __m256 vis = _mm256_set1_ps(neg_inv_s);
+  const __m256 fpx = _mm256_mul_ps(vis, s.fx), fpy = _mm256_mul_ps(vis, s.fy);
+  const __m256 n1 = s.n1, na = s.na;
+  /* wall and the contact-averaged tension */
+  const __m256 rn = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(xx, xx), _mm256_mul_ps(yy, yy)));
+  const __m256 wall = _mm256_and_ps(_mm256_cmp_ps(_mm256_sub_ps(_mm256_set1_ps(R0), rn),
+                                                  _mm256_set1_ps(band), _CMP_LE_OQ), one);
+  const __m256 L0 = per_ring(lam_rows, 3, l, n, r0, R);
+  const __m256 L1 = per_ring(lam_rows + 1, 3, l, n, r0, R);
+  const __m256 L2 = per_ring(lam_rows + 2, 3, l, n, r0, R);
+  const __m256 total = _mm256_add_ps(
+      _mm256_add_ps(_mm256_mul_ps(n1, L0), _mm256_mul_ps(_mm256_sub_ps(na, n1), L1)),
+      _mm256_mul_ps(wall, L2));
+  const __m256 count = _mm256_add_ps(na, wall);
+  const __m256 lam = _mm256_blendv_ps(zero, _mm256_div_ps(total, max_nan(count, one)),
+                                      _mm256_cmp_ps(count, zero, _CMP_GT_OQ));
+  const __m256 wf = _mm256_div_ps(
+      _mm256_mul_ps(_mm256_set1_ps(neg_ws), max_nan(_mm256_sub_ps(rn, _mm256_set1_ps(R0)), zero)),
+      max_nan(rn, _mm256_set1_ps(1e-30f)));
+  /* bonds: perimeter + tension */
+  const __m256 bx = _mm256_sub_ps(xx, xp), by = _mm256_sub_ps(yy, yp);
+  const __m256 length = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(bx, bx), _mm256_mul_ps(by, by)));
+  const __m256 ux = _mm256_div_ps(bx, length), uy = _mm256_div_ps(by, length);
+  const __m256 bxn = _mm256_sub_ps(xn, xx), byn = _mm256_sub_ps(yn, yy);
+  const __m256 length_n = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(bxn, bxn),
+                                                       _mm256_mul_ps(byn, byn)));
+  const __m256 uxn = _mm256_div_ps(bxn, length_n), uyn = _mm256_div_ps(byn, length_n);
+  const __m256 vP = _mm256_set1_ps(eps_P_l0), vl0 = _mm256_set1_ps(inv_l0);
+  const __m256 cn = _mm256_add_ps(
+      _mm256_mul_ps(vP, _mm256_sub_ps(_mm256_mul_ps(length_n, vl0), one)), lam);
+  const __m256 cs = _mm256_add_ps(
+      _mm256_mul_ps(vP, _mm256_sub_ps(_mm256_mul_ps(length, vl0), one)), lam);
+  /* the area term */
+  const __m256 g = per_ring(ga, 1, l, n, r0, R);
+  const __m256 fx = _mm256_add_ps(
+      _mm256_add_ps(_mm256_sub_ps(_mm256_add_ps(fpx, _mm256_mul_ps(cn, uxn)),
+                                  _mm256_mul_ps(cs, ux)),
+                    _mm256_mul_ps(g, _mm256_sub_ps(yn, yp))),
+      _mm256_mul_ps(wf, xx));
+  const __m256 fy = _mm256_add_ps(
+      _mm256_add_ps(_mm256_sub_ps(_mm256_add_ps(fpy, _mm256_mul_ps(cn, uyn)),
+                                  _mm256_mul_ps(cs, uy)),
+                    _mm256_mul_ps(g, _mm256_sub_ps(xp, xn))),
+      _mm256_mul_ps(wf, yy));
+  /* the move: x + dt (v0 n + mu F), stored as (x, y) pairs */
+  const __m256 vdt = _mm256_set1_ps(dt), vmu = _mm256_set1_ps(mu);
+  const __m256 nx = _mm256_add_ps(xx, _mm256_mul_ps(_mm256_add_ps(
+      per_ring(hx, 1, l, n, r0, R), _mm256_mul_ps(fx, vmu)), vdt));
+  const __m256 ny = _mm256_add_ps(yy, _mm256_mul_ps(_mm256_add_ps(
+      per_ring(hy, 1, l, n, r0, R), _mm256_mul_ps(fy, vmu)), vdt));
+  const __m256 lo = _mm256_unpacklo_ps(nx, ny), hi = _mm256_unpackhi_ps(nx, ny);
+  const __m256 a = _mm256_permute2f128_ps(lo, hi, 0x20);  /* particles 0-3 */
+  const __m256 b = _mm256_permute2f128_ps(lo, hi, 0x31);  /* particles 4-7 */
+  const int64_t m = P - i < 8 ? P - i : 8;
+  const __m256i pair_lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  const __m256i va = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(2 * m)), pair_lane);
+  const __m256i vb = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(2 * m - 8)), pair_lane);
+  _mm256_maskstore_ps(x_new + 2 * i, va, a);
+  _mm256_maskstore_ps(x_new + 2 * i + 8, vb, b);
+  /* d2 = |x_new - reference|^2, largest per replica */
+  const __m256 ra = _mm256_maskload_ps(reference + 2 * i, va);
+  const __m256 rb = _mm256_maskload_ps(reference + 2 * i + 8, vb);
+  const __m256 rx = _mm256_castpd_ps(_mm256_permute4x64_pd(
+      _mm256_castps_pd(_mm256_shuffle_ps(ra, rb, 0x88)), 0xD8));
+  const __m256 ry = _mm256_castpd_ps(_mm256_permute4x64_pd(
+      _mm256_castps_pd(_mm256_shuffle_ps(ra, rb, 0xDD)), 0xD8));
+  const __m256 dx = _mm256_sub_ps(nx, rx), dy = _mm256_sub_ps(ny, ry);
+  const __m256 dd = _mm256_and_ps(_mm256_castsi256_ps(valid), _mm256_add_ps(
+      _mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)));
+  if (i + 8 <= w->end) {
+    w->acc = max_nan(w->acc, dd);
+  } else {  /* the last vector, or one that reaches into the next replica(s) */
+    float lanes_dd[8];
+    _mm256_storeu_ps(lanes_dd, dd);
+    float m8 = 0.0f;
+    for (int k = 0; k < 8; ++k) m8 = max_nan_1(m8, ((float*)&w->acc)[k]);
+    for (int64_t k = 0; k < m; ++k) {
+      for (; i + k >= w->end; w->end += w->span) {
+        w->mine[w->rep] = max_nan_1(w->mine[w->rep], m8);
+        m8 = 0.0f;
+        ++w->rep;
+      }
+      m8 = max_nan_1(m8, lanes_dd[k]);
+    }
+    w->mine[w->rep] = max_nan_1(w->mine[w->rep], m8);
+    w->acc = zero;
+  }
+}
+
+/* The replica maxima: each thread's last accumulator, then (one thread, after all) the
+   largest over the threads into d2. */
+static inline void worst_close(worst_d2* w, int64_t replicas, const float* worst, int nt,
+                               float* d2) {
+  if (w->rep < replicas) {
+    float m8 = 0.0f;
+    for (int k = 0; k < 8; ++k) m8 = max_nan_1(m8, ((float*)&w->acc)[k]);
+    w->mine[w->rep] = max_nan_1(w->mine[w->rep], m8);
+  }
+#pragma omp barrier
+#pragma omp single
+  for (int64_t b = 0; b < replicas; ++b) {
+    float m = worst[b];
+    for (int t = 1; t < nt; ++t) m = max_nan_1(m, worst[t * replicas + b]);
+    d2[b] = m;
+  }
+}
+
+/* A thread's share of the vectors [v_lo, v_hi), its first ring and place, its d2 state. */
+#define THREAD_SHARE                                                                    \
+  const int nt = omp_get_num_threads(), tid = omp_get_thread_num();                     \
+  const int64_t v_lo = nvec * tid / nt, v_hi = nvec * (tid + 1) / nt;                   \
+  int64_t r0 = 8 * v_lo / n, j0 = 8 * v_lo % n;                                         \
+  worst_d2 w = {_mm256_setzero_ps(), 8 * v_lo / span, (8 * v_lo / span + 1) * span,     \
+                span, worst + tid * replicas};                                          \
+  for (int64_t b = 0; b < replicas; ++b) w.mine[b] = 0.0f;
+
 void ring_step(const float* xs, const float* ys, const float* sums, const float* lam_rows,
                const float* theta, const float* v0, const float* reference, int64_t R,
                int64_t n, int64_t replicas, const float* c, int64_t threads, float* scratch,
                float* x_new, float* d2) {
   const int64_t P = R * n, nvec = (P + 7) / 8, span = P / replicas;
-  const float neg_inv_s = c[0], R0 = c[1], band = c[2], neg_ws = c[3], eps_P_l0 = c[4],
-              inv_l0 = c[5], c_ga = c[6], inv_A0 = c[7], dt = c[8], mu = c[9];
   float* ga = scratch;
   float* hx = scratch + R;
   float* hy = scratch + 2 * R;
@@ -879,144 +1052,101 @@ void ring_step(const float* xs, const float* ys, const float* sums, const float*
 #pragma omp parallel if (threads > 1) num_threads(threads)
   {
 #pragma omp for schedule(static)
-    for (int64_t r = 0; r < R; ++r) {  /* pass 1 */
-      const float* x = xs + r * n;
-      const float* y = ys + r * n;
-      float s = x[0] * y[1] - x[1] * y[0];
-      for (int64_t j = 1; j < n - 1; ++j) s = s + (x[j] * y[j + 1] - x[j + 1] * y[j]);
-      s = s + (x[n - 1] * y[0] - x[0] * y[n - 1]);
-      ga[r] = c_ga * ((0.5f * s) * inv_A0 - 1.0f);
-      hx[r] = cosf(theta[r]) * v0[r];
-      hy[r] = sinf(theta[r]) * v0[r];
-    }
-    const int nt = omp_get_num_threads(), tid = omp_get_thread_num();
-    const int64_t v_lo = nvec * tid / nt, v_hi = nvec * (tid + 1) / nt;
-    int64_t r0 = 8 * v_lo / n, j0 = 8 * v_lo % n;  /* ring and place of lane 0 */
-    int64_t rep = 8 * v_lo / span, end = (rep + 1) * span;  /* replica of lane 0, its end */
-    float* mine = worst + tid * replicas;
-    for (int64_t b = 0; b < replicas; ++b) mine[b] = 0.0f;
-    const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
-    const __m256i pair_lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    __m256 acc = zero;  /* the largest d2 of replica rep so far */
-    for (int64_t v = v_lo; v < v_hi; ++v) {  /* pass 2 */
+    for (int64_t r = 0; r < R; ++r) ring_terms(xs, ys, theta, v0, r, n, c[6], c[7], ga, hx, hy);
+    THREAD_SHARE
+    for (int64_t v = v_lo; v < v_hi; ++v) {
       const int64_t i = 8 * v;
       const ring_lanes l = lanes_at(i, P, n, r0, j0);
-      const __m256i valid = l.valid;
-      const __m256 xx = _mm256_maskload_ps(xs + i, valid);
-      const __m256 yy = _mm256_maskload_ps(ys + i, valid);
-      const __m256 xp = _mm256_blendv_ps(_mm256_maskload_ps(xs + i - 1, valid),
-                                         _mm256_maskload_ps(xs + i + n - 1, valid), l.first);
-      const __m256 yp = _mm256_blendv_ps(_mm256_maskload_ps(ys + i - 1, valid),
-                                         _mm256_maskload_ps(ys + i + n - 1, valid), l.first);
-      const __m256 xn = _mm256_blendv_ps(_mm256_maskload_ps(xs + i + 1, valid),
-                                         _mm256_maskload_ps(xs + i + 1 - n, valid), l.last);
-      const __m256 yn = _mm256_blendv_ps(_mm256_maskload_ps(ys + i + 1, valid),
-                                         _mm256_maskload_ps(ys + i + 1 - n, valid), l.last);
-      const __m256 vis = _mm256_set1_ps(neg_inv_s);
-      const __m256 fpx = _mm256_mul_ps(vis, _mm256_maskload_ps(sums + i, valid));
-      const __m256 fpy = _mm256_mul_ps(vis, _mm256_maskload_ps(sums + P + i, valid));
-      const __m256 n1 = _mm256_maskload_ps(sums + 2 * P + i, valid);
-      const __m256 na = _mm256_maskload_ps(sums + 3 * P + i, valid);
-      /* wall and the contact-averaged tension */
-      const __m256 rn = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(xx, xx),
-                                                     _mm256_mul_ps(yy, yy)));
-      const __m256 wall = _mm256_and_ps(_mm256_cmp_ps(_mm256_sub_ps(_mm256_set1_ps(R0), rn),
-                                                      _mm256_set1_ps(band), _CMP_LE_OQ), one);
-      const __m256 L0 = per_ring(lam_rows, 3, &l, n, r0, R);
-      const __m256 L1 = per_ring(lam_rows + 1, 3, &l, n, r0, R);
-      const __m256 L2 = per_ring(lam_rows + 2, 3, &l, n, r0, R);
-      const __m256 total = _mm256_add_ps(
-          _mm256_add_ps(_mm256_mul_ps(n1, L0), _mm256_mul_ps(_mm256_sub_ps(na, n1), L1)),
-          _mm256_mul_ps(wall, L2));
-      const __m256 count = _mm256_add_ps(na, wall);
-      const __m256 lam = _mm256_blendv_ps(zero, _mm256_div_ps(total, max_nan(count, one)),
-                                          _mm256_cmp_ps(count, zero, _CMP_GT_OQ));
-      const __m256 wf = _mm256_div_ps(
-          _mm256_mul_ps(_mm256_set1_ps(neg_ws),
-                        max_nan(_mm256_sub_ps(rn, _mm256_set1_ps(R0)), zero)),
-          max_nan(rn, _mm256_set1_ps(1e-30f)));
-      /* bonds: perimeter + tension */
-      const __m256 bx = _mm256_sub_ps(xx, xp), by = _mm256_sub_ps(yy, yp);
-      const __m256 length = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(bx, bx),
-                                                         _mm256_mul_ps(by, by)));
-      const __m256 ux = _mm256_div_ps(bx, length), uy = _mm256_div_ps(by, length);
-      const __m256 bxn = _mm256_sub_ps(xn, xx), byn = _mm256_sub_ps(yn, yy);
-      const __m256 length_n = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(bxn, bxn),
-                                                           _mm256_mul_ps(byn, byn)));
-      const __m256 uxn = _mm256_div_ps(bxn, length_n), uyn = _mm256_div_ps(byn, length_n);
-      const __m256 vP = _mm256_set1_ps(eps_P_l0), vl0 = _mm256_set1_ps(inv_l0);
-      const __m256 cn = _mm256_add_ps(
-          _mm256_mul_ps(vP, _mm256_sub_ps(_mm256_mul_ps(length_n, vl0), one)), lam);
-      const __m256 cs = _mm256_add_ps(
-          _mm256_mul_ps(vP, _mm256_sub_ps(_mm256_mul_ps(length, vl0), one)), lam);
-      /* the area term */
-      const __m256 g = per_ring(ga, 1, &l, n, r0, R);
-      const __m256 fx = _mm256_add_ps(
-          _mm256_add_ps(_mm256_sub_ps(_mm256_add_ps(fpx, _mm256_mul_ps(cn, uxn)),
-                                      _mm256_mul_ps(cs, ux)),
-                        _mm256_mul_ps(g, _mm256_sub_ps(yn, yp))),
-          _mm256_mul_ps(wf, xx));
-      const __m256 fy = _mm256_add_ps(
-          _mm256_add_ps(_mm256_sub_ps(_mm256_add_ps(fpy, _mm256_mul_ps(cn, uyn)),
-                                      _mm256_mul_ps(cs, uy)),
-                        _mm256_mul_ps(g, _mm256_sub_ps(xp, xn))),
-          _mm256_mul_ps(wf, yy));
-      /* the move: x + dt (v0 n + mu F) */
-      const __m256 vdt = _mm256_set1_ps(dt), vmu = _mm256_set1_ps(mu);
-      const __m256 nx = _mm256_add_ps(xx, _mm256_mul_ps(_mm256_add_ps(
-          per_ring(hx, 1, &l, n, r0, R), _mm256_mul_ps(fx, vmu)), vdt));
-      const __m256 ny = _mm256_add_ps(yy, _mm256_mul_ps(_mm256_add_ps(
-          per_ring(hy, 1, &l, n, r0, R), _mm256_mul_ps(fy, vmu)), vdt));
-      const __m256 lo = _mm256_unpacklo_ps(nx, ny), hi = _mm256_unpackhi_ps(nx, ny);
-      const __m256 a = _mm256_permute2f128_ps(lo, hi, 0x20);  /* particles 0-3, (x, y) */
-      const __m256 b = _mm256_permute2f128_ps(lo, hi, 0x31);  /* particles 4-7 */
-      const int64_t m = P - i < 8 ? P - i : 8;
-      const __m256i va = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(2 * m)), pair_lane);
-      const __m256i vb = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(2 * m - 8)), pair_lane);
-      _mm256_maskstore_ps(x_new + 2 * i, va, a);
-      _mm256_maskstore_ps(x_new + 2 * i + 8, vb, b);
-      /* d2 = |x_new - reference|^2, largest per replica */
-      const __m256 ra = _mm256_maskload_ps(reference + 2 * i, va);
-      const __m256 rb = _mm256_maskload_ps(reference + 2 * i + 8, vb);
-      const __m256 rx = _mm256_castpd_ps(_mm256_permute4x64_pd(
-          _mm256_castps_pd(_mm256_shuffle_ps(ra, rb, 0x88)), 0xD8));
-      const __m256 ry = _mm256_castpd_ps(_mm256_permute4x64_pd(
-          _mm256_castps_pd(_mm256_shuffle_ps(ra, rb, 0xDD)), 0xD8));
-      const __m256 dx = _mm256_sub_ps(nx, rx), dy = _mm256_sub_ps(ny, ry);
-      const __m256 dd = _mm256_and_ps(_mm256_castsi256_ps(valid), _mm256_add_ps(
-          _mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)));
-      if (i + 8 <= end) {
-        acc = max_nan(acc, dd);
-      } else {  /* the last vector, or one that reaches into the next replica(s) */
-        float lanes_dd[8];
-        _mm256_storeu_ps(lanes_dd, dd);
-        float w = 0.0f;
-        for (int k = 0; k < 8; ++k) w = max_nan_1(w, ((float*)&acc)[k]);
-        for (int64_t k = 0; k < m; ++k) {
-          for (; i + k >= end; end += span) {
-            mine[rep] = max_nan_1(mine[rep], w);
-            w = 0.0f;
-            ++rep;
-          }
-          w = max_nan_1(w, lanes_dd[k]);
-        }
-        mine[rep] = max_nan_1(mine[rep], w);
-        acc = zero;
-      }
+      const pair_lanes s = {_mm256_maskload_ps(sums + i, l.valid),
+                            _mm256_maskload_ps(sums + P + i, l.valid),
+                            _mm256_maskload_ps(sums + 2 * P + i, l.valid),
+                            _mm256_maskload_ps(sums + 3 * P + i, l.valid)};
+      ring_move(xs, ys, s, lam_rows, ga, hx, hy, reference, i, P, R, n, r0, &l, c, x_new, &w);
       for (j0 += 8; j0 >= n; j0 -= n) ++r0;
     }
-    if (v_hi > v_lo && rep < replicas) {
-      float w = 0.0f;
-      for (int k = 0; k < 8; ++k) w = max_nan_1(w, ((float*)&acc)[k]);
-      mine[rep] = max_nan_1(mine[rep], w);
+    worst_close(&w, replicas, worst, nt, d2);
+  }
+}
+
+/* The whole step in one pass over the particles: each overflow level's pair sums first
+   (into scratch), then for 8 particles at a time the main table's sums, each level's
+   added back through its slot (+0.0 without a column, level by level, as
+   step_pair_sums), the ring forces and the move (ring_step), so that the sums never go
+   to memory. The same values as step_pair_sums then ring_step, bit for bit, from the
+   positions x (P, 2), whose padded planes it makes first. pc: the constants of
+   pair_sums; c: ring_step's. scratch: 2 (P + 2 n + 1) + 4 (sum of the levels' Q) + 3 R
+   + threads * replicas floats. */
+void step_fused(const float* x, float sentinel, const int32_t* main_pk, int64_t K0,
+                int64_t levels, const int32_t* const* level_pk, const int64_t* level_K,
+                const int64_t* level_Q, const int64_t* const* level_rows,
+                const int64_t* const* level_slot, const float* pc, const float* lam_rows,
+                const float* theta, const float* v0, const float* reference, int64_t R,
+                int64_t n, int64_t replicas, const float* c, int64_t threads,
+                float* scratch, float* x_new, float* d2) {
+  const int64_t P = R * n, nvec = (P + 7) / 8, span = P / replicas;
+  float* xb = scratch;  /* the padded planes of kernels.padded_planes */
+  float* yb = scratch + P + 2 * n + 1;
+  const float* xs = xb + n;
+  const float* ys = yb + n;
+  for (int64_t j = 0; j < n; ++j) xb[j] = yb[j] = xb[n + P + 1 + j] = yb[n + P + 1 + j] = 0.0f;
+  xb[n + P] = yb[n + P] = sentinel;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t i = 0; i < P; ++i) {
+    xb[n + i] = x[2 * i];
+    yb[n + i] = x[2 * i + 1];
+  }
+  float* level_sums = yb + P + 2 * n + 1;
+  int64_t total_q = 0;
+  for (int64_t lv = 0; lv < levels; ++lv) {
+    pair_sums(xs, ys, level_pk[lv], level_rows[lv], level_K[lv], level_Q[lv], pc[0], pc[1],
+              pc[2], pc[3], pc[4], pc[5], threads, level_sums + 4 * total_q);
+    total_q += level_Q[lv];
+  }
+  float* ga = level_sums + 4 * total_q;
+  float* hx = ga + R;
+  float* hy = ga + 2 * R;
+  float* worst = ga + 3 * R;
+#pragma omp parallel if (threads > 1) num_threads(threads)
+  {
+#pragma omp for schedule(static)
+    for (int64_t r = 0; r < R; ++r) ring_terms(xs, ys, theta, v0, r, n, c[6], c[7], ga, hx, hy);
+    THREAD_SHARE
+    for (int64_t v = v_lo; v < v_hi; ++v) {
+      const int64_t i = 8 * v;
+      const ring_lanes l = lanes_at(i, P, n, r0, j0);
+      const __m256 px = _mm256_maskload_ps(xs + i, l.valid);
+      const __m256 py = _mm256_maskload_ps(ys + i, l.valid);
+      pair_lanes s = i + 8 <= P
+          ? pair_vec(xs, ys, main_pk, K0, P, i, px, py, l.valid, 1, pc[0], pc[1], pc[2],
+                     pc[3], pc[4], pc[5])
+          : pair_vec(xs, ys, main_pk, K0, P, i, px, py, l.valid, 0, pc[0], pc[1], pc[2],
+                     pc[3], pc[4], pc[5]);
+      if (levels) {  /* each level's sums added back, lane by lane */
+        float lane_sums[4][8];
+        _mm256_storeu_ps(lane_sums[0], s.fx);
+        _mm256_storeu_ps(lane_sums[1], s.fy);
+        _mm256_storeu_ps(lane_sums[2], s.n1);
+        _mm256_storeu_ps(lane_sums[3], s.na);
+        const float* ls = level_sums;
+        for (int64_t lv = 0; lv < levels; ++lv) {
+          const int64_t Q = level_Q[lv];
+          const int64_t* slot = level_slot[lv];
+          for (int64_t k = 0; k < 8 && i + k < P; ++k) {
+            const int64_t col = slot[i + k];
+            for (int q = 0; q < 4; ++q)
+              lane_sums[q][k] = lane_sums[q][k] + (col < Q ? ls[q * Q + col] : 0.0f);
+          }
+          ls += 4 * Q;
+        }
+        s.fx = _mm256_loadu_ps(lane_sums[0]);
+        s.fy = _mm256_loadu_ps(lane_sums[1]);
+        s.n1 = _mm256_loadu_ps(lane_sums[2]);
+        s.na = _mm256_loadu_ps(lane_sums[3]);
+      }
+      ring_move(xs, ys, s, lam_rows, ga, hx, hy, reference, i, P, R, n, r0, &l, c, x_new, &w);
+      for (j0 += 8; j0 >= n; j0 -= n) ++r0;
     }
-#pragma omp barrier
-#pragma omp single
-    for (int64_t b = 0; b < replicas; ++b) {
-      float w = worst[b];
-      for (int t = 1; t < nt; ++t) w = max_nan_1(w, worst[t * replicas + b]);
-      d2[b] = w;
-    }
+    worst_close(&w, replicas, worst, nt, d2);
   }
 }
 """
@@ -1124,6 +1254,9 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
     lib.step_pair_sums.restype = None
     lib.ring_step.argtypes = [vp] * 7 + [i64] * 3 + [vp, i64, vp, vp, vp]
     lib.ring_step.restype = None
+    lib.step_fused.argtypes = [vp, f, vp] + [i64] * 2 + [vp] * 10 + [i64] * 3 + \
+        [vp, i64] + [vp] * 3
+    lib.step_fused.restype = None
     for name, real in (("table_count_f32", ctypes.c_float), ("table_count_f64", ctypes.c_double),
                        ("table_count_avx2", ctypes.c_float),
                        ("table_count_runs", ctypes.c_float)):
@@ -1453,23 +1586,9 @@ def ring_step(xb: torch.Tensor, yb: torch.Tensor, sums: torch.Tensor,
     the last list build; ``constants``: :func:`torchrings.kernels.ring_constants`, then
     ``dt, mu``.
     """
-    _kernel("ring_step")
+    args = _ring_inputs("ring_step", xb, yb, sums, lam_rows, theta, v0, reference,
+                        replicas, constants)
     R, n, _ = reference.shape
-    P = R * n
-    if n < 2 or replicas < 1 or R % replicas:
-        raise ValueError(f"ring_step: rings of n = {n} >= 2, in replicas = {replicas} "
-                         f"equal blocks of the R = {R} rings")
-    for name, t, shape in (("xb", xb, (P + 2 * n + 1,)), ("yb", yb, (P + 2 * n + 1,)),
-                           ("sums", sums, (4, P)), ("lam_rows", lam_rows, (R, 3)),
-                           ("theta", theta, (R,)), ("v0", v0, (R,)),
-                           ("reference", reference, (R, n, 2))):
-        if t.dtype != torch.float32 or t.device.type != "cpu" or tuple(t.shape) != shape:
-            raise ValueError(f"ring_step: {name} must be a CPU float32 tensor of shape "
-                             f"{shape}, got {t.dtype} {tuple(t.shape)} on {t.device}")
-    if len(constants) != 10:
-        raise ValueError(f"ring_step: 10 constants (kernels.ring_constants, dt, mu), got "
-                         f"{len(constants)}")
-    args = [t.contiguous() for t in (xb, yb, sums, lam_rows, theta, v0, reference)]
     threads = torch.get_num_threads()
     x_new = torch.empty(R, n, 2, dtype=torch.float32)
     d2 = torch.empty(replicas, dtype=torch.float32)
@@ -1487,6 +1606,105 @@ def _ring_step_fake(xb: torch.Tensor, yb: torch.Tensor, sums: torch.Tensor,
                     lam_rows: torch.Tensor, theta: torch.Tensor, v0: torch.Tensor,
                     reference: torch.Tensor, replicas: int, constants: list[float]
                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    return reference.new_empty(reference.shape), reference.new_empty(replicas)
+
+
+def _ring_inputs(op: str, *tensors: torch.Tensor | int | list[float]
+                 ) -> list[torch.Tensor]:
+    """The checked, contiguous inputs of :func:`ring_step` (``xb, yb, sums, lam_rows,
+    theta, v0, reference, replicas, constants``) or :func:`step_fused` (``x, lam_rows,
+    theta, v0, reference, replicas, constants``), the tensors in that order."""
+    _kernel(op)
+    *given, replicas, constants = tensors
+    reference = given[-1]
+    R, n, _ = reference.shape
+    P = R * n
+    if n < 2 or replicas < 1 or R % replicas:
+        raise ValueError(f"{op}: rings of n = {n} >= 2, in replicas = {replicas} "
+                         f"equal blocks of the R = {R} rings")
+    head = ((("xb", (P + 2 * n + 1,)), ("yb", (P + 2 * n + 1,)), ("sums", (4, P)))
+            if len(given) == 7 else (("x", (R, n, 2)),))
+    names = (*head, ("lam_rows", (R, 3)), ("theta", (R,)), ("v0", (R,)),
+             ("reference", (R, n, 2)))
+    for (name, shape), t in zip(names, given, strict=True):
+        if t.dtype != torch.float32 or t.device.type != "cpu" or tuple(t.shape) != shape:
+            raise ValueError(f"{op}: {name} must be a CPU float32 tensor of shape "
+                             f"{shape}, got {t.dtype} {tuple(t.shape)} on {t.device}")
+    if len(constants) != 10:
+        raise ValueError(f"{op}: 10 constants (kernels.ring_constants, dt, mu), got "
+                         f"{len(constants)}")
+    return [t.contiguous() for t in given]
+
+
+def step_fused_eager(x: torch.Tensor, main: torch.Tensor, tables: list[torch.Tensor],
+                     rows: list[torch.Tensor], slots: list[torch.Tensor],
+                     pair_constants: list[float], lam_rows: torch.Tensor,
+                     theta: torch.Tensor, v0: torch.Tensor, reference: torch.Tensor,
+                     replicas: int, constants: list[float]
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`step_pair_sums` then :func:`ring_step` in one pass over the particles (the
+    sums of 8 particles go straight into their forces and move, never to memory): the
+    same new positions ``(R, n, 2)`` and replica maxima ``(replicas,)``, bit for bit.
+
+    ``main``, ``tables``, ``rows``, ``slots``: the step table (as :func:`step_pair_sums`);
+    ``pair_constants``: :func:`torchrings.kernels.native_constants`; the rest as
+    :func:`ring_step`.
+
+    :func:`step_fused` is this function as a ``torch.library`` custom op, for compiled
+    graphs; called directly (eager) it skips the dispatcher's wrappers, about 85 us a
+    call on the development host (``benchmarks/RESULTS.md``, issue 19, fifteenth
+    session).
+    """
+    from .forces import SENTINEL_COORD
+
+    R, n, _ = reference.shape
+    P = R * n
+    x, lam_rows, theta, v0, reference = _ring_inputs(
+        "step_fused", x, lam_rows, theta, v0, reference, replicas, constants)
+    if main.dtype != torch.int32 or main.dim() != 2 or main.shape[1] != P:
+        raise ValueError(f"step_fused: main must be a ({P} columns) int32 table, got "
+                         f"{main.dtype} {tuple(main.shape)}")
+    if not len(tables) == len(rows) == len(slots):
+        raise ValueError("step_fused: one table, rows and slot per level")
+    main = main.contiguous()
+    tables = [t.contiguous() for t in tables]
+    rows = [r.contiguous() for r in rows]
+    slots = [sl.contiguous() for sl in slots]
+    for t, r, sl in zip(tables, rows, slots, strict=True):
+        _ptr(t, torch.int32, "table", "step_fused")
+        _ptr(r, torch.int64, "rows", "step_fused")
+        _ptr(sl, torch.int64, "slot", "step_fused")
+        if r.shape != (t.shape[1],) or sl.shape != (P,):
+            raise ValueError("step_fused: rows must be (Q,) and slot (P,)")
+    threads = torch.get_num_threads()
+    x_new = torch.empty(R, n, 2, dtype=torch.float32)
+    d2 = torch.empty(replicas, dtype=torch.float32)
+    scratch = torch.empty(2 * (P + 2 * n + 1) + 4 * sum(t.shape[1] for t in tables)
+                          + 3 * R + threads * replicas, dtype=torch.float32)
+    i64, vp, f = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
+    _lib.step_fused(x.data_ptr(), SENTINEL_COORD, main.data_ptr(),
+                    main.shape[0], len(tables), _array(vp, [t.data_ptr() for t in tables]),
+                    _array(i64, [t.shape[0] for t in tables]),
+                    _array(i64, [t.shape[1] for t in tables]),
+                    _array(vp, [r.data_ptr() for r in rows]),
+                    _array(vp, [sl.data_ptr() for sl in slots]), _array(f, pair_constants),
+                    lam_rows.data_ptr(), theta.data_ptr(), v0.data_ptr(),
+                    reference.data_ptr(), R, n, replicas, _array(f, constants), threads,
+                    scratch.data_ptr(), x_new.data_ptr(), d2.data_ptr())
+    return x_new, d2
+
+
+step_fused = torch.library.custom_op(f"{OP_NAMESPACE}::step_fused",
+                                     mutates_args=())(step_fused_eager)
+
+
+@step_fused.register_fake
+def _step_fused_fake(x: torch.Tensor, main: torch.Tensor, tables: list[torch.Tensor],
+                     rows: list[torch.Tensor], slots: list[torch.Tensor],
+                     pair_constants: list[float], lam_rows: torch.Tensor,
+                     theta: torch.Tensor, v0: torch.Tensor, reference: torch.Tensor,
+                     replicas: int, constants: list[float]
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
     return reference.new_empty(reference.shape), reference.new_empty(replicas)
 
 
