@@ -757,3 +757,23 @@ def _list_pairs(sim: tr.Simulation) -> tuple[torch.Tensor, ...]:
     nl = sim.nlist
     nl.ensure_pairs()
     return nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group
+
+
+@pytest.mark.parametrize("n", [16, 17, 100, 1005, 5])
+def test_normals_equal_torch_randn_bit_for_bit(n):
+    """The C normals are ``torch.randn`` in float64 (then cast), bit for bit, for one and
+    three generators, counts that are and are not multiples of 16 (ATen's last, partial
+    block) and below 16 (torch's own path), and leave every generator where randn does."""
+    for B in (1, 3):
+        for dtype in (torch.float32, torch.float64):
+            mine = [torch.Generator().manual_seed(n + b) for b in range(B)]
+            theirs = [torch.Generator().manual_seed(n + b) for b in range(B)]
+            got = native.normals(mine, n, dtype)
+            want = torch.cat([torch.randn(n, generator=g, dtype=torch.float64)
+                              for g in theirs]).to(dtype)
+            assert got.dtype == dtype and torch.equal(got, want)
+            assert all(torch.equal(torch.rand(3, generator=a), torch.rand(3, generator=b))
+                       for a, b in zip(mine, theirs, strict=True))
+    assert native.normals_active(torch.device("cpu"))
+    with native.disabled():
+        assert not native.normals_active(torch.device("cpu"))

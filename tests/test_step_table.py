@@ -221,13 +221,22 @@ def test_growing_overflow_levels_recompile_neither_the_step_nor_the_fill():
     """From a lattice the overflow levels grow at almost every rebuild; their shapes are
     compiled dynamic, so three wider levels (deeper ``K``, more columns ``Q``) reuse one
     compiled step and fill pass, and each gives the same step bit for bit (the extra
-    slots hold the sentinel). With static shapes each growth compiled both anew."""
+    slots hold the sentinel). With static shapes each growth compiled both anew. The C
+    loops are off: where they run (float32 on AVX2 CPUs) nothing of the step or the fill
+    is compiled."""
     from torch._dynamo.utils import counters
+
+    from torchrings import native
 
     p = ModelParams(N=130, Lambda=10.0)
     eq = tr.Simulation(p, tr.init_state(p, seed=5, dtype=torch.float32), seed=5)
     eq.run(40)
-    sim = tr.Simulation(p, eq.state, seed=9, compile=True)
+    with native.disabled():
+        _grow_levels(p, eq.state, counters)
+
+
+def _grow_levels(p, start, counters):
+    sim = tr.Simulation(p, start, seed=9, compile=True)
     before = counters["stats"]["unique_graphs"]
     sim.run(1)
     # this size is compiled by no other test: a graph must appear here, or the compiled

@@ -16,9 +16,9 @@ both (``docs/adding_a_term.md``).
   where the native one is not active;
 - :func:`ring_forces`: from the pair sums, the total force with the tension, wall,
   bonds and area (:func:`ring_planes` the ring neighbours, :func:`ring_sum` each ring's
-  sum in a fixed order); where :func:`torchrings.native.active`, the step
-  (:func:`torchrings.integrate.fused_step`) runs it in C with the move
-  (:func:`torchrings.native.ring_step`), equal bit for bit to it compiled;
+  sum in a fixed order); where :func:`torchrings.native.ring_active`, the step
+  (:func:`torchrings.integrate.fused_step`) runs it in C with the pair sums and the move
+  (:func:`torchrings.native.step_fused`), equal bit for bit to it compiled;
 - :func:`step_force_planes`: pair sums and :func:`ring_forces` on the
   :func:`padded_planes` of the positions (the torch form of the step's forces, and the
   public :func:`step_force`).
@@ -247,8 +247,9 @@ def ring_forces(xb: torch.Tensor, yb: torch.Tensor, fx: torch.Tensor, fy: torch.
     term of MODEL.md ("Energy", "Tension"). ``xb, yb``: the padded planes of
     :func:`step_force_planes`.
 
-    :func:`torchrings.native.ring_step` computes the same, operation by operation, in
-    the step (the C mirrors this function: :data:`torchrings.native.MIRRORED`).
+    :func:`torchrings.native.ring_step` and :func:`torchrings.native.step_fused` compute
+    the same, operation by operation, in the step (the C mirrors this function:
+    :data:`torchrings.native.MIRRORED`).
     """
     R, n = fx.shape
     xx, xp, xn = ring_planes(xb, R, n)

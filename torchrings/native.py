@@ -1,5 +1,6 @@
-"""The step's hot loops in hand-written C: the pair loop (x86 AVX2, float32, CPU) and the
-step table's build (x86 AVX2, float32 and float64, CPU).
+"""The step's hot loops in hand-written C: the pair loop and the rest of the step (x86
+AVX2, float32, CPU), the step table's build (x86 AVX2, float32 and float64, CPU) and the
+noise's normal draws.
 
 **The pair loop.** The compiled step's pair loop (:func:`torchrings.kernels.pair_block`)
 gathers two coordinates per slot of the step table. Inductor's C++ code gathers lane by
@@ -12,6 +13,22 @@ in one call) and :func:`pair_sums` (one table) are ``torch.library`` custom ops,
 the compiled step calls them from its graph as extern kernels and fuses the rest around
 them; the eager step calls them directly. They are used where :func:`active` holds:
 float32 tensors on the CPU, a CPU with AVX2, the kernel built and checked.
+
+**The rest of the step.** :func:`ring_step` computes, from the pair sums,
+:func:`torchrings.kernels.ring_forces` (the wall, the contact-averaged tension, the
+perimeter and area terms) and :func:`torchrings.integrate.euler_update` (the move and
+each replica's largest displacement), operation by operation as inductor compiles them,
+8 particles a vector in flat order. :func:`step_fused` is the whole step but the
+polarity in one call and one pass: the padded planes, the levels' sums, then for 8
+particles at a time their main-table sums, the levels' add-back, their forces and move,
+so that the sums never go to memory. Where :func:`ring_active` holds (:func:`active` and
+the ring code it mirrors unchanged), :func:`torchrings.integrate.fused_step` calls it,
+eagerly even in a compiled simulation (nothing is left to compile), and the trajectory
+is the compiled torch step's bit for bit. An edit to ``ring_forces`` (a new bonded
+term) turns only this off.
+
+**The noise.** :func:`normals` gives ``torch.randn``'s float64 normals bit for bit from
+its uniforms, the Box-Muller transform of ATen's ``normal_fill`` over the threads.
 
 **The table build.** :func:`table_count` and :func:`table_fill` are the count and fill
 passes of :func:`torchrings.step_table.compiled_step_pairs` (the keep bits of each
@@ -29,7 +46,7 @@ replace the torch search and the vectorised hooking of
 :mod:`torchrings.observables` on the CPU, where :func:`records_active` holds (integer
 results: the same table and labels).
 
-Figures: ``benchmarks/RESULTS.md``, issue 19, ninth and tenth sessions.
+Figures: ``benchmarks/RESULTS.md``, issue 19, ninth, tenth and fifteenth sessions.
 
 :func:`load` builds the C once (with the C compiler, ``$CC`` or ``cc``, about a second)
 into the cache folder ``$TORCHRINGS_CACHE_DIR`` (default ``~/.cache/torchrings``), keyed
@@ -57,7 +74,7 @@ import tempfile
 import threading
 import tokenize
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -1149,13 +1166,52 @@ void step_fused(const float* x, float sentinel, const int32_t* main_pk, int64_t 
     worst_close(&w, replicas, worst, nt, d2);
   }
 }
+
+/* torch.randn's float64 normals on the CPU (ATen's normal_fill) from its uniforms: for
+   each of B replicas, n normals (n >= 16) from the `stride` uniforms u[b * stride ..]
+   (torch.rand of the replica's generator: n of them, and 16 more when n % 16 != 0),
+   block by block of 16: z[j] = sqrt(-2 log(1 - u[j])) cos(2 pi u[j + 8]) and z[j + 8]
+   the same with sin, j < 8; a last, partial block is made from the 16 extra uniforms
+   over the last 16 places. The same operations in the same order (the C library's
+   log, cos, sin, no FMA), so the same bits; written as float (the float64 draw rounded,
+   as torch's .to) or as double. */
+static inline void normal_block(const double* u, double* z) {
+  for (int j = 0; j < 8; ++j) {
+    const double u1 = 1 - u[j];
+    const double u2 = u[j + 8];
+    const double radius = sqrt(-2 * log(u1));
+    const double theta = 2.0 * 3.14159265358979323846 * u2;
+    z[j] = radius * cos(theta) * 1.0 + 0.0;
+    z[j + 8] = radius * sin(theta) * 1.0 + 0.0;
+  }
+}
+
+void normals(const double* u, int64_t B, int64_t n, int64_t stride, int64_t threads,
+             float* out32, double* out64) {
+  const int64_t blocks = n / 16, parts = blocks + (n % 16 != 0);
+  const int64_t cut = n % 16 ? n - 16 : n;  /* the places the full blocks keep */
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+  for (int64_t t = 0; t < B * parts; ++t) {
+    const int64_t b = t / parts, k = t % parts;  /* replica, block (k == blocks: partial) */
+    double z[16];
+    normal_block(u + b * stride + (k < blocks ? 16 * k : n), z);
+    const int64_t at = k < blocks ? 16 * k : n - 16;
+    for (int j = 0; j < 16 && (k == blocks || at + j < cut); ++j) {
+      if (out32) out32[b * n + at + j] = (float)z[j];
+      else out64[b * n + at + j] = z[j];
+    }
+  }
+}
 """
 
 #: Compiler flags: AVX2 (no ``-march=native``, so that a cache folder shared by the
 #: nodes of a cluster holds code every AVX2 node runs), no FMA contraction and no fast
-#: math, so that the arithmetic is inductor's, operation by operation.
-FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fopenmp", "-shared",
-         "-fPIC", "-std=c11")
+#: math, so that the arithmetic is inductor's, operation by operation. ``-fno-math-errno``
+#: changes no result (the C library's functions are the same; errno is never read): it
+#: lets the compiler take sin and cos of one angle in one ``sincos`` call (the normals:
+#: 134 -> 80 us for 10^4 at 2 threads) and a square root in one instruction.
+FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fno-math-errno",
+         "-fopenmp", "-shared", "-fPIC", "-std=c11")
 
 #: Fingerprint (:func:`fingerprint`) of the torch code :data:`SOURCE` mirrors:
 #: :func:`torchrings.kernels.pair_block`, one table's loop and the levels' add-back
@@ -1254,6 +1310,8 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
     lib.step_pair_sums.restype = None
     lib.ring_step.argtypes = [vp] * 7 + [i64] * 3 + [vp, i64, vp, vp, vp]
     lib.ring_step.restype = None
+    lib.normals.argtypes = [vp] + [i64] * 4 + [vp, vp]
+    lib.normals.restype = None
     lib.step_fused.argtypes = [vp, f, vp] + [i64] * 2 + [vp] * 10 + [i64] * 3 + \
         [vp, i64] + [vp] * 3
     lib.step_fused.restype = None
@@ -1706,6 +1764,34 @@ def _step_fused_fake(x: torch.Tensor, main: torch.Tensor, tables: list[torch.Ten
                      replicas: int, constants: list[float]
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     return reference.new_empty(reference.shape), reference.new_empty(replicas)
+
+
+def normals_active(device: torch.device) -> bool:
+    """Whether :func:`normals` may replace ``torch.randn`` on ``device``: the kernel
+    loaded and enabled, the CPU."""
+    return _enabled and _loaded and device.type == "cpu"
+
+
+def normals(generators: Sequence[torch.Generator], n: int, dtype: torch.dtype
+            ) -> torch.Tensor:
+    """``torch.cat([torch.randn(n, generator=g, dtype=torch.float64) for g in
+    generators]).to(dtype)``, bit for bit and leaving each generator where ``randn``
+    leaves it, with the Box-Muller transform of ATen's CPU ``normal_fill`` in C over the
+    threads (torch's runs it on one thread, in scalar code: about 5 times its uniform
+    draws). ``n < 16`` (another algorithm in torch) draws with ``torch.randn``."""
+    if n < 16:
+        xi = torch.cat([torch.randn(n, generator=g, dtype=torch.float64) for g in generators])
+        return xi.to(dtype)
+    _kernel("normals")
+    stride = n + (16 if n % 16 else 0)
+    u = torch.cat([torch.rand(stride, generator=g, dtype=torch.float64) for g in generators])
+    out = torch.empty(len(generators) * n, dtype=dtype)
+    wide = dtype == torch.float64
+    if not wide and dtype != torch.float32:
+        raise ValueError(f"normals: dtype must be float32 or float64, got {dtype}")
+    _lib.normals(u.data_ptr(), len(generators), n, stride, torch.get_num_threads(),
+                 None if wide else out.data_ptr(), out.data_ptr() if wide else None)
+    return out
 
 
 # ---------------------------------------------------------------------- the table build

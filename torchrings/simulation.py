@@ -335,10 +335,13 @@ class Simulation:
         """One standard normal draw per ring from its replica's generator.
 
         Drawn in float64 and then cast, so that float32 and float64 runs of the same seed
-        see the same noise (to float32 rounding).
+        see the same noise (to float32 rounding). On the CPU :func:`native.normals` draws
+        the same numbers bit for bit, its transform over the threads.
         """
         s = self.state
         n = s.rings_per_system
+        if native.normals_active(s.device):
+            return native.normals(self.generators, n, s.dtype)
         draws = [torch.randn(n, generator=g, device=s.device, dtype=torch.float64)
                  for g in self.generators]
         xi = draws[0] if len(draws) == 1 else torch.cat(draws)
