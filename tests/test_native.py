@@ -108,7 +108,7 @@ def test_compiled_step_with_the_native_loops_runs_the_torch_trajectory_bit_for_b
     """A compiled run (rebuilds and growing levels included) is the same with the C
     loops and without them, position for position; so a run resumed on either continues
     the other bit for bit. In float64 only the table build is C (the pair loop is the
-    float32 one)."""
+    float32 one). In float32 an eager run is the same too (both run the C step)."""
     p = ModelParams(N=105, Lambda=10.0)  # not 130: test_step_table must compile that first
     start = _dense().state.to(dtype=dtype)
     with native.disabled():
@@ -121,6 +121,10 @@ def test_compiled_step_with_the_native_loops_runs_the_torch_trajectory_bit_for_b
     assert plain.nlist.n_builds > 1
     assert torch.equal(plain.state.positions, fast.state.positions)
     assert torch.equal(plain.state.theta, fast.state.theta)
+    if dtype == torch.float32:  # the whole step in C: the eager simulation runs it too
+        eager = tr.Simulation(p, start, seed=1)
+        eager.run(60)
+        assert torch.equal(eager.state.positions, fast.state.positions)
 
 
 def test_eager_step_with_the_native_loop_gives_the_public_forces():
