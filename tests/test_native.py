@@ -781,3 +781,28 @@ def test_normals_equal_torch_randn_bit_for_bit(n):
     assert native.normals_active(torch.device("cpu"))
     with native.disabled():
         assert not native.normals_active(torch.device("cpu"))
+
+
+def test_table_pair_energies_in_c_equal_the_torch_sums():
+    """The records' core and adhesion energies in C equal the torch sums over the same
+    step table (main part and two overflow levels, a column count that is not a multiple
+    of 8) to float32 rounding, eager and inside the compiled records' graph."""
+    from torchrings.kernels import table_pair_energies
+
+    sim = _dense()
+    s, p = sim.state, sim.params
+    sp = step_pairs(*_list_pairs(sim), s.n_particles, p.n, s.types, p.sigma + 1.0,
+                    (1, 2, 24, 2, 16), adapt=False)
+    t = sp.tensors()
+    assert len(t) == 7 and s.n_particles % 8 != 0
+    got = table_pair_energies(s.positions, t, sim.coeffs)
+    with native.disabled():
+        want = table_pair_energies(s.positions, t, sim.coeffs)
+    compiled = torch.compile(table_pair_energies, dynamic=False)(s.positions, t, sim.coeffs)
+    for name in ("core", "adhesion"):
+        assert float(want[name]) > 0
+        assert abs(float(got[name]) - float(want[name])) <= 1e-5 * float(want[name])
+        assert float(compiled[name]) == float(got[name])
+    xs, ys = _planes(s.positions)
+    torch.library.opcheck(native.table_pair_energies,
+                          (xs, ys, [t[0], t[1]], [None, t[2]], p.sigma, p.l_adh))

@@ -114,14 +114,20 @@ def table_pair_energies(x: torch.Tensor, sp: tuple[torch.Tensor, ...], c: Coeffi
     rounding: another summation order), without building that padded ``(P, K0 + K1 +
     K2)`` view: the main part ``(K0, P)`` and each level's ``(K, Q)`` columns are read
     where they are. What the runner's records log (:meth:`Simulation.energy_terms`).
+    Where :func:`torchrings.native.active`, the sums run in C
+    (:func:`torchrings.native.table_pair_energies`, to rounding the same).
     """
     P = x.shape[0] * x.shape[1]
     sentinel = x.new_full((1,), SENTINEL_COORD)
     xs = torch.cat([x[..., 0].reshape(-1), sentinel])
     ys = torch.cat([x[..., 1].reshape(-1), sentinel])
     sigma, l_adh = c.sigma, c.l_adh
-    core = adhesion = x.new_zeros(())
     parts = [(sp[0], None)] + [(sp[i], sp[i + 1]) for i in range(1, len(sp), 3)]
+    if native.active(xs):  # the same sums in C (to rounding)
+        e = native.table_pair_energies(xs, ys, [t for t, _ in parts], [r for _, r in parts],
+                                       sigma, l_adh).to(x.dtype)
+        return {"core": 0.25 * c.eps_c * e[0], "adhesion": 0.25 * c.eps_adh * e[1]}
+    core = adhesion = x.new_zeros(())
     for table, rows in parts:  # the main part, then each level's (table, rows)
         idx, other, _ = unpack_slots(table)
         px = xs[:P] if rows is None else take(xs, rows)

@@ -1202,6 +1202,70 @@ void normals(const double* u, int64_t B, int64_t n, int64_t stride, int64_t thre
     }
   }
 }
+
+/* kernels.table_pair_energies' sums over one table (K slots a column, Q columns; column c
+   is particle rows[c], or c where rows is NULL): for each slot, e = (r / sigma - 1)^2 in
+   float as torch computes it, r the distance to the slot's particle; out[0] += e of the
+   slots of a real particle (index < P) within sigma (the core), out[1] += e of the
+   other-ring slots with sigma < r <= l_adh (the adhesion). Summed in float over a
+   column's slots, then in double over the columns. */
+void pair_energies(const float* xs, const float* ys, const int32_t* pk, const int64_t* rows,
+                   int64_t K, int64_t Q, int64_t P, float sigma, float l_adh,
+                   int64_t threads, double* out) {
+  const int64_t nvec = (Q + 7) / 8;
+  double core = 0.0, adhesion = 0.0;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static) \
+    reduction(+ : core, adhesion)
+  for (int64_t v = 0; v < nvec; ++v) {
+    const int64_t c = 8 * v;
+    const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    const __m256i valid = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(Q - c)), lane);
+    const __m256 vf = _mm256_castsi256_ps(valid);
+    __m256 px, py;
+    if (rows) {
+      int32_t own[8];
+      for (int k = 0; k < 8; ++k) own[k] = c + k < Q ? (int32_t)rows[c + k] : 0;
+      const __m256i r = _mm256_loadu_si256((const __m256i*)own);
+      px = _mm256_i32gather_ps(xs, r, 4);
+      py = _mm256_i32gather_ps(ys, r, 4);
+    } else {
+      px = _mm256_maskload_ps(xs + c, valid);
+      py = _mm256_maskload_ps(ys + c, valid);
+    }
+    const __m256i mask = _mm256_set1_epi32(536870911), vP = _mm256_set1_epi32((int)P);
+    const __m256 vs = _mm256_set1_ps(sigma), vl = _mm256_set1_ps(l_adh);
+    const __m256 one = _mm256_set1_ps(1.0f);
+    __m256 ec = _mm256_setzero_ps(), ea = ec;
+    for (int64_t k = 0; k < K; ++k) {
+      const __m256i p = _mm256_maskload_epi32(pk + k * Q + c, valid);
+      const __m256i idx = _mm256_and_si256(p, mask);
+      const __m256 other = _mm256_castsi256_ps(
+          _mm256_cmpgt_epi32(_mm256_srai_epi32(p, 29), _mm256_setzero_si256()));
+      const __m256 dx = _mm256_sub_ps(px, _mm256_i32gather_ps(xs, idx, 4));
+      const __m256 dy = _mm256_sub_ps(py, _mm256_i32gather_ps(ys, idx, 4));
+      const __m256 r = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)));
+      const __m256 t = _mm256_sub_ps(_mm256_div_ps(r, vs), one);
+      const __m256 e = _mm256_mul_ps(t, t);
+      const __m256 real = _mm256_castsi256_ps(_mm256_cmpgt_epi32(vP, idx));
+      const __m256 in_core = _mm256_and_ps(_mm256_and_ps(vf, real),
+                                           _mm256_cmp_ps(r, vs, _CMP_LE_OQ));
+      const __m256 in_adh = _mm256_and_ps(
+          _mm256_and_ps(_mm256_and_ps(vf, other), _mm256_cmp_ps(r, vs, _CMP_GT_OQ)),
+          _mm256_cmp_ps(r, vl, _CMP_LE_OQ));
+      ec = _mm256_add_ps(ec, _mm256_and_ps(in_core, e));
+      ea = _mm256_add_ps(ea, _mm256_and_ps(in_adh, e));
+    }
+    float lc[8], la[8];
+    _mm256_storeu_ps(lc, ec);
+    _mm256_storeu_ps(la, ea);
+    for (int k = 0; k < 8; ++k) {
+      core += lc[k];
+      adhesion += la[k];
+    }
+  }
+  out[0] += core;
+  out[1] += adhesion;
+}
 """
 
 #: Compiler flags: AVX2 (no ``-march=native``, so that a cache folder shared by the
@@ -1216,6 +1280,7 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fno-math-errn
 #: Fingerprint (:func:`fingerprint`) of the torch code :data:`SOURCE` mirrors:
 #: :func:`torchrings.kernels.pair_block`, one table's loop and the levels' add-back
 #: (:func:`~torchrings.kernels.table_sums`, :func:`~torchrings.kernels.step_table_sums`),
+#: the records' pair energies (:func:`~torchrings.kernels.table_pair_energies`),
 #: :func:`torchrings.step_table.unpack_slots` with the slot codes and
 #: :func:`~torchrings.step_table.overflow_columns`, and the table build's passes
 #: (:func:`torchrings.step_table._candidates`, ``_count_pass``, ``_pop_lowest``,
@@ -1228,7 +1293,7 @@ FLAGS = ("-O3", "-mavx2", "-ffp-contract=off", "-fno-fast-math", "-fno-math-errn
 #: A term added to ``pair_block`` or ``ring_forces`` changes it, and :func:`load` then
 #: keeps the torch code (with a warning) until the C has the term too and this line the
 #: new value: so a new term is never silently left out of the step.
-MIRRORED = "c5a9c47558ecea63:f1429b4c98f32258:957d881b870f4d4a:dca679b76020ccdf"
+MIRRORED = "9d12f052545222de:f1429b4c98f32258:957d881b870f4d4a:dca679b76020ccdf"
 
 #: The float32 count pass: ``"runs"`` (one particle at a time, the candidates of each of
 #: its stencil runs 8 a vector: contiguous loads, no gathers; ``benchmarks/RESULTS.md``,
@@ -1310,6 +1375,8 @@ def _build(folder: Path | None = None) -> ctypes.CDLL:
     lib.step_pair_sums.restype = None
     lib.ring_step.argtypes = [vp] * 7 + [i64] * 3 + [vp, i64, vp, vp, vp]
     lib.ring_step.restype = None
+    lib.pair_energies.argtypes = [vp] * 4 + [i64] * 3 + [f] * 2 + [i64, vp]
+    lib.pair_energies.restype = None
     lib.normals.argtypes = [vp] + [i64] * 4 + [vp, vp]
     lib.normals.restype = None
     lib.step_fused.argtypes = [vp, f, vp] + [i64] * 2 + [vp] * 10 + [i64] * 3 + \
@@ -1381,7 +1448,8 @@ def fingerprint() -> str:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     codes = (st.INDEX_BITS, st.CODE_SAME, st.CODE_TYPE2, st.CODE_TYPE1)
-    return ":".join((digest(kernels.pair_block, kernels.table_sums, kernels.step_table_sums),
+    return ":".join((digest(kernels.pair_block, kernels.table_sums, kernels.step_table_sums,
+                            kernels.table_pair_energies),
                      digest(st.unpack_slots, st.overflow_columns, codes),
                      digest(st._candidates, st._count_pass, st._pop_lowest, st._fill_pass,
                             st.TAG_BIT, st.ROWS, nb.cell_sort, nb.stencil_runs, nb.cell_ids,
@@ -1792,6 +1860,43 @@ def normals(generators: Sequence[torch.Generator], n: int, dtype: torch.dtype
     _lib.normals(u.data_ptr(), len(generators), n, stride, torch.get_num_threads(),
                  None if wide else out.data_ptr(), out.data_ptr() if wide else None)
     return out
+
+
+@torch.library.custom_op(f"{OP_NAMESPACE}::table_pair_energies", mutates_args=())
+def table_pair_energies(xs: torch.Tensor, ys: torch.Tensor, tables: list[torch.Tensor],
+                        rows: list[torch.Tensor | None], sigma: float, l_adh: float
+                        ) -> torch.Tensor:
+    """The sums of :func:`torchrings.kernels.table_pair_energies` in C, float64 ``(2,)``:
+    ``(r/sigma - 1)^2`` over the core slots and over the adhesion slots of the step
+    table's parts ``tables`` (the main part with ``rows`` None, then each level with its
+    columns' particles), each pair seen from both of its particles. ``xs, ys``: the
+    float32 coordinate planes, the sentinel at ``P``. Equal to the torch sums to
+    float32 rounding (another order of summation, in double over the columns)."""
+    _kernel("table_pair_energies")
+    P = xs.shape[0] - 1
+    out = torch.zeros(2, dtype=torch.float64)
+    xs, ys = xs.contiguous(), ys.contiguous()
+    for name, t in (("xs", xs), ("ys", ys)):
+        if t.dtype != torch.float32 or t.device.type != "cpu":
+            raise TypeError(f"table_pair_energies: {name} must be a CPU torch.float32 "
+                            f"tensor, got {t.dtype} on {t.device}")
+    for table, r in zip(tables, rows, strict=True):
+        table = _checked("table_pair_energies", xs, ys, table, "table")[2]
+        K, Q = table.shape
+        if r is not None:
+            r = r.contiguous()
+            _ptr(r, torch.int64, "rows", "table_pair_energies")
+        _lib.pair_energies(xs.data_ptr(), ys.data_ptr(), table.data_ptr(),
+                           None if r is None else r.data_ptr(), K, Q, P, sigma, l_adh,
+                           torch.get_num_threads(), out.data_ptr())
+    return out
+
+
+@table_pair_energies.register_fake
+def _table_pair_energies_fake(xs: torch.Tensor, ys: torch.Tensor, tables: list[torch.Tensor],
+                              rows: list[torch.Tensor | None], sigma: float, l_adh: float
+                              ) -> torch.Tensor:
+    return xs.new_empty(2, dtype=torch.float64)
 
 
 # ---------------------------------------------------------------------- the table build
