@@ -1651,6 +1651,26 @@ def _pair_sums_fake(xs: torch.Tensor, ys: torch.Tensor, table: torch.Tensor,
     return xs.new_empty(4, table.shape[1])
 
 
+def _levels(op: str, tables: list[torch.Tensor], rows: list[torch.Tensor],
+            slots: list[torch.Tensor], P: int
+            ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]:
+    """The overflow levels of a step table of ``P`` particles, checked (int32 ``(K, Q)``
+    tables, int64 ``(Q,)`` rows and ``(P,)`` slots, one of each per level) and
+    contiguous, for :func:`step_pair_sums` and :func:`step_fused`."""
+    if not len(tables) == len(rows) == len(slots):
+        raise ValueError(f"{op}: one table, rows and slot per level")
+    tables = [t.contiguous() for t in tables]
+    rows = [r.contiguous() for r in rows]
+    slots = [sl.contiguous() for sl in slots]
+    for t, r, sl in zip(tables, rows, slots, strict=True):
+        _ptr(t, torch.int32, "table", op)
+        _ptr(r, torch.int64, "rows", op)
+        _ptr(sl, torch.int64, "slot", op)
+        if r.shape != (t.shape[1],) or sl.shape != (P,):
+            raise ValueError(f"{op}: rows must be (Q,) and slot (P,)")
+    return tables, rows, slots
+
+
 @torch.library.custom_op(f"{OP_NAMESPACE}::step_pair_sums", mutates_args=())
 def step_pair_sums(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
                    tables: list[torch.Tensor], rows: list[torch.Tensor],
@@ -1661,18 +1681,8 @@ def step_pair_sums(xs: torch.Tensor, ys: torch.Tensor, main: torch.Tensor,
     :func:`torchrings.kernels.step_force_planes` adds them, in one call (bit for bit
     the same)."""
     xs, ys, main = _checked("step_pair_sums", xs, ys, main, "main")
-    if not len(tables) == len(rows) == len(slots):
-        raise ValueError("step_pair_sums: one table, rows and slot per level")
     K0, P = main.shape
-    tables = [t.contiguous() for t in tables]
-    rows = [r.contiguous() for r in rows]
-    slots = [sl.contiguous() for sl in slots]
-    for t, r, sl in zip(tables, rows, slots, strict=True):
-        _ptr(t, torch.int32, "table", "step_pair_sums")
-        _ptr(r, torch.int64, "rows", "step_pair_sums")
-        _ptr(sl, torch.int64, "slot", "step_pair_sums")
-        if r.shape != (t.shape[1],) or sl.shape != (P,):
-            raise ValueError("step_pair_sums: rows must be (Q,) and slot (P,)")
+    tables, rows, slots = _levels("step_pair_sums", tables, rows, slots, P)
     out = torch.empty(4, P, dtype=torch.float32)
     scratch = torch.empty(4 * max([t.shape[1] for t in tables], default=1),
                           dtype=torch.float32)
@@ -1768,16 +1778,18 @@ def step_fused_eager(x: torch.Tensor, main: torch.Tensor, tables: list[torch.Ten
                      theta: torch.Tensor, v0: torch.Tensor, reference: torch.Tensor,
                      replicas: int, constants: list[float]
                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`step_pair_sums` then :func:`ring_step` in one pass over the particles (the
-    sums of 8 particles go straight into their forces and move, never to memory): the
-    same new positions ``(R, n, 2)`` and replica maxima ``(replicas,)``, bit for bit.
+    """The whole step but the polarity, in C, from the positions ``x`` ``(R, n, 2)``:
+    their :func:`torchrings.kernels.padded_planes`, then :func:`step_pair_sums` and
+    :func:`ring_step` in one pass over the particles (the sums of 8 particles go straight
+    into their forces and move, never to memory). The same new positions ``(R, n, 2)``
+    and replica maxima ``(replicas,)`` as those two, bit for bit.
 
     ``main``, ``tables``, ``rows``, ``slots``: the step table (as :func:`step_pair_sums`);
     ``pair_constants``: :func:`torchrings.kernels.native_constants`; the rest as
     :func:`ring_step`.
 
     :func:`step_fused` is this function as a ``torch.library`` custom op, for compiled
-    graphs; called directly (eager) it skips the dispatcher's wrappers, about 85 us a
+    graphs; called directly (eager) it skips the dispatcher's wrappers, about 90 us a
     call on the development host (``benchmarks/RESULTS.md``, issue 19, fifteenth
     session).
     """
@@ -1790,18 +1802,8 @@ def step_fused_eager(x: torch.Tensor, main: torch.Tensor, tables: list[torch.Ten
     if main.dtype != torch.int32 or main.dim() != 2 or main.shape[1] != P:
         raise ValueError(f"step_fused: main must be a ({P} columns) int32 table, got "
                          f"{main.dtype} {tuple(main.shape)}")
-    if not len(tables) == len(rows) == len(slots):
-        raise ValueError("step_fused: one table, rows and slot per level")
     main = main.contiguous()
-    tables = [t.contiguous() for t in tables]
-    rows = [r.contiguous() for r in rows]
-    slots = [sl.contiguous() for sl in slots]
-    for t, r, sl in zip(tables, rows, slots, strict=True):
-        _ptr(t, torch.int32, "table", "step_fused")
-        _ptr(r, torch.int64, "rows", "step_fused")
-        _ptr(sl, torch.int64, "slot", "step_fused")
-        if r.shape != (t.shape[1],) or sl.shape != (P,):
-            raise ValueError("step_fused: rows must be (Q,) and slot (P,)")
+    tables, rows, slots = _levels("step_fused", tables, rows, slots, P)
     threads = torch.get_num_threads()
     x_new = torch.empty(R, n, 2, dtype=torch.float32)
     d2 = torch.empty(replicas, dtype=torch.float32)
