@@ -36,7 +36,8 @@ def euler_update(xx: torch.Tensor, yy: torch.Tensor, fx: torch.Tensor, fy: torch
     ``xx, yy, fx, fy`` ``(R, n)``, with each ring's heading ``n_j = (cos theta_j, sin
     theta_j)`` and speed ``v0`` ``(R,)``; and the largest squared displacement from
     ``reference`` of each of the ``replicas`` (equal contiguous blocks of rings), for
-    the rebuild check. :func:`torchrings.native.ring_step` mirrors it."""
+    the rebuild check. :func:`torchrings.native.ring_step` and
+    :func:`~torchrings.native.step_fused` mirror it."""
     nx = xx + k.dt * ((torch.cos(theta) * v0)[:, None] + k.mu * fx)
     ny = yy + k.dt * ((torch.sin(theta) * v0)[:, None] + k.mu * fy)
     x_new = torch.stack([nx, ny], dim=-1)
