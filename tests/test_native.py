@@ -672,6 +672,9 @@ def test_ring_step_refuses_wrong_input_and_has_a_consistent_fake():
         native.ring_step(*args, 4, c)
     with pytest.raises(ValueError, match="10 constants"):
         native.ring_step(*args, 1, c[:8])
+    empty = (xb[:1], yb[:1], sums[:, :0], lam_rows[:0], theta[:0], v0[:0], ref[:0])
+    with pytest.raises(ValueError, match="R = 0 >= 1 rings"):  # not a division by zero
+        native.ring_step(*empty, 2, c)
     torch.library.opcheck(native.ring_step, (*args, 2, c))
 
 
@@ -778,6 +781,11 @@ def test_normals_equal_torch_randn_bit_for_bit(n):
             assert got.dtype == dtype and torch.equal(got, want)
             assert all(torch.equal(torch.rand(3, generator=a), torch.rand(3, generator=b))
                        for a, b in zip(mine, theirs, strict=True))
+    g = torch.Generator().manual_seed(0)
+    before = g.get_state()
+    with pytest.raises(ValueError, match="float32 or float64"):
+        native.normals([g], 32, torch.float16)
+    assert torch.equal(g.get_state(), before)  # a refused call draws nothing
     assert native.normals_active(torch.device("cpu"))
     with native.disabled():
         assert not native.normals_active(torch.device("cpu"))
@@ -806,3 +814,5 @@ def test_table_pair_energies_in_c_equal_the_torch_sums():
     xs, ys = _planes(s.positions)
     torch.library.opcheck(native.table_pair_energies,
                           (xs, ys, [t[0], t[1]], [None, t[2]], p.sigma, p.l_adh))
+    with pytest.raises(ValueError, match="rows must be"):
+        native.table_pair_energies(xs, ys, [t[1]], [t[2][1:]], p.sigma, p.l_adh)

@@ -1755,9 +1755,9 @@ def _ring_inputs(op: str, *tensors: torch.Tensor | int | list[float]
     reference = given[-1]
     R, n, _ = reference.shape
     P = R * n
-    if n < 2 or replicas < 1 or R % replicas:
+    if R < 1 or n < 2 or replicas < 1 or R % replicas:
         raise ValueError(f"{op}: rings of n = {n} >= 2, in replicas = {replicas} "
-                         f"equal blocks of the R = {R} rings")
+                         f"equal blocks of the R = {R} >= 1 rings")
     head = ((("xb", (P + 2 * n + 1,)), ("yb", (P + 2 * n + 1,)), ("sums", (4, P)))
             if len(given) == 7 else (("x", (R, n, 2)),))
     names = (*head, ("lam_rows", (R, 3)), ("theta", (R,)), ("v0", (R,)),
@@ -1853,12 +1853,12 @@ def normals(generators: Sequence[torch.Generator], n: int, dtype: torch.dtype
         xi = torch.cat([torch.randn(n, generator=g, dtype=torch.float64) for g in generators])
         return xi.to(dtype)
     _kernel("normals")
-    stride = n + (16 if n % 16 else 0)
-    u = torch.cat([torch.rand(stride, generator=g, dtype=torch.float64) for g in generators])
-    out = torch.empty(len(generators) * n, dtype=dtype)
     wide = dtype == torch.float64
     if not wide and dtype != torch.float32:
         raise ValueError(f"normals: dtype must be float32 or float64, got {dtype}")
+    stride = n + (16 if n % 16 else 0)
+    u = torch.cat([torch.rand(stride, generator=g, dtype=torch.float64) for g in generators])
+    out = torch.empty(len(generators) * n, dtype=dtype)
     _lib.normals(u.data_ptr(), len(generators), n, stride, torch.get_num_threads(),
                  None if wide else out.data_ptr(), out.data_ptr() if wide else None)
     return out
@@ -1888,6 +1888,9 @@ def table_pair_energies(xs: torch.Tensor, ys: torch.Tensor, tables: list[torch.T
         if r is not None:
             r = r.contiguous()
             _ptr(r, torch.int64, "rows", "table_pair_energies")
+            if r.shape != (Q,):
+                raise ValueError(f"table_pair_energies: rows must be ({Q},), got "
+                                 f"{tuple(r.shape)}")
         _lib.pair_energies(xs.data_ptr(), ys.data_ptr(), table.data_ptr(),
                            None if r is None else r.data_ptr(), K, Q, P, sigma, l_adh,
                            torch.get_num_threads(), out.data_ptr())
