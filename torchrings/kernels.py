@@ -251,7 +251,7 @@ def ring_forces(xb: torch.Tensor, yb: torch.Tensor, fx: torch.Tensor, fy: torch.
     na`` ``(R, n)`` (:func:`pair_block`): the core and adhesion forces, the wall, the
     contact-averaged tension, the perimeter and tension along the bonds, and the area
     term of MODEL.md ("Energy", "Tension"). ``xb, yb``: the padded planes of
-    :func:`step_force_planes`.
+    :func:`padded_planes`.
 
     :func:`torchrings.native.ring_step` and :func:`torchrings.native.step_fused` compute
     the same, operation by operation, in the step (the C mirrors this function:

@@ -100,6 +100,11 @@ static inline float scalar_max(float a, float b) {
   return (a != a || b != b) ? NAN : (a > b ? a : b);
 }
 
+/* inductor's maximum of 8 lanes: NaN where either is NaN */
+static inline __m256 max_nan(__m256 a, __m256 b) {
+  return _mm256_or_ps(_mm256_max_ps(a, b), _mm256_cmp_ps(a, b, _CMP_UNORD_Q));
+}
+
 typedef struct { __m256 fx, fy, n1, na; } pair_lanes;
 
 /* The sums of 8 columns c .. c + 7 of one table (K slots a column, Q columns a row) whose
@@ -128,8 +133,7 @@ static inline __attribute__((always_inline)) pair_lanes pair_vec(
     __m256 adh = _mm256_and_ps(other, _mm256_cmp_ps(r2, vla2, _CMP_LE_OQ));
     __m256 w = _mm256_mul_ps(_mm256_and_ps(adh, one), veps_adh);
     w = _mm256_blendv_ps(w, veps_c, _mm256_cmp_ps(r2, vs2, _CMP_LE_OQ));
-    __m256 rc = _mm256_or_ps(_mm256_max_ps(r2, tiny), _mm256_cmp_ps(r2, tiny, _CMP_UNORD_Q));
-    __m256 rs = _mm256_div_ps(one, _mm256_sqrt_ps(rc));
+    __m256 rs = _mm256_div_ps(one, _mm256_sqrt_ps(max_nan(r2, tiny)));
     __m256 coef = _mm256_mul_ps(w, _mm256_sub_ps(rs, vinv));
     a0 = _mm256_add_ps(a0, _mm256_mul_ps(coef, gx));
     a1 = _mm256_add_ps(a1, _mm256_mul_ps(coef, gy));
@@ -856,14 +860,6 @@ void splice_level(const int32_t* old, int64_t q_old, const int64_t* old_slot,
    c: -1/sigma, R0, wall band, -wall stiffness, eps_P/l0, 1/l0, -eps_A/(2 A0), 1/A0, dt,
    mu. scratch: 3 R + threads * replicas floats. x_new, reference: (P, 2) interleaved;
    d2: (replicas,). */
-static inline __m256 max_nan(__m256 a, __m256 b) {
-  return _mm256_or_ps(_mm256_max_ps(a, b), _mm256_cmp_ps(a, b, _CMP_UNORD_Q));
-}
-
-static inline float max_nan_1(float a, float b) {
-  return (a != a || b != b) ? NAN : (a > b ? a : b);
-}
-
 typedef struct {  /* the lanes of the vector at particle i: valid, ring (r0 + q), ends */
   __m256i valid, ring;
   __m256 first, last, next;  /* next: lanes of ring r0 + 1 */
@@ -1016,16 +1012,16 @@ static inline __attribute__((always_inline)) void ring_move(
     float lanes_dd[8];
     _mm256_storeu_ps(lanes_dd, dd);
     float m8 = 0.0f;
-    for (int k = 0; k < 8; ++k) m8 = max_nan_1(m8, ((float*)&w->acc)[k]);
+    for (int k = 0; k < 8; ++k) m8 = scalar_max(m8, ((float*)&w->acc)[k]);
     for (int64_t k = 0; k < m; ++k) {
       for (; i + k >= w->end; w->end += w->span) {
-        w->mine[w->rep] = max_nan_1(w->mine[w->rep], m8);
+        w->mine[w->rep] = scalar_max(w->mine[w->rep], m8);
         m8 = 0.0f;
         ++w->rep;
       }
-      m8 = max_nan_1(m8, lanes_dd[k]);
+      m8 = scalar_max(m8, lanes_dd[k]);
     }
-    w->mine[w->rep] = max_nan_1(w->mine[w->rep], m8);
+    w->mine[w->rep] = scalar_max(w->mine[w->rep], m8);
     w->acc = zero;
   }
 }
@@ -1036,14 +1032,14 @@ static inline void worst_close(worst_d2* w, int64_t replicas, const float* worst
                                float* d2) {
   if (w->rep < replicas) {
     float m8 = 0.0f;
-    for (int k = 0; k < 8; ++k) m8 = max_nan_1(m8, ((float*)&w->acc)[k]);
-    w->mine[w->rep] = max_nan_1(w->mine[w->rep], m8);
+    for (int k = 0; k < 8; ++k) m8 = scalar_max(m8, ((float*)&w->acc)[k]);
+    w->mine[w->rep] = scalar_max(w->mine[w->rep], m8);
   }
 #pragma omp barrier
 #pragma omp single
   for (int64_t b = 0; b < replicas; ++b) {
     float m = worst[b];
-    for (int t = 1; t < nt; ++t) m = max_nan_1(m, worst[t * replicas + b]);
+    for (int t = 1; t < nt; ++t) m = scalar_max(m, worst[t * replicas + b]);
     d2[b] = m;
   }
 }
@@ -1459,16 +1455,17 @@ def fingerprint() -> str:
                             kernels.ring_constants, integrate.euler_update)))
 
 
-def _self_check() -> str | None:
-    """Why the loaded kernel may not be used, or None: the code it mirrors changed, or
-    it disagrees with eager :func:`torchrings.kernels.pair_block` on a random table (both
-    kinds of column, all three slot codes, close and far pairs and the sentinel)."""
+def _self_check(now: str | None = None) -> str | None:
+    """Why the loaded kernel may not be used, or None: the code it mirrors changed
+    (``now``: its :func:`fingerprint`, read here unless given), or it disagrees with
+    eager :func:`torchrings.kernels.pair_block` on a random table (both kinds of column,
+    all three slot codes, close and far pairs and the sentinel)."""
     from .forces import coefficients
     from .kernels import native_constants, pair_block, step_constants
     from .params import ModelParams
 
     try:
-        now = fingerprint()
+        now = now or fingerprint()
     except (OSError, TypeError, SyntaxError) as err:  # no source to read
         return f"cannot read the torch pair loop's source ({err})"
     if now.split(":")[:3] != MIRRORED.split(":")[:3]:
@@ -1493,19 +1490,20 @@ def _self_check() -> str | None:
     return None
 
 
-def _ring_check() -> str | None:
+def _ring_check(now: str | None = None) -> str | None:
     """Why :func:`ring_step` may not be used, or None: the torch code it mirrors changed
-    (the last part of :data:`MIRRORED`), or it disagrees with
+    (the last part of :data:`MIRRORED`; ``now`` as for :func:`_self_check`), or it
+    disagrees with
     :func:`torchrings.kernels.ring_forces` and :func:`torchrings.integrate.euler_update`
     on random rings of 3 and of 10, in 3 and 1 replicas (some particles past the wall,
     without contacts and with both kinds)."""
     from .forces import coefficients
     from .integrate import euler_update
-    from .kernels import ring_constants, ring_forces, step_constants
+    from .kernels import padded_planes, ring_constants, ring_forces, step_constants
     from .params import ModelParams
 
     try:
-        now = fingerprint()
+        now = now or fingerprint()
     except (OSError, TypeError, SyntaxError) as err:  # no source to read
         return f"cannot read the torch ring forces' source ({err})"
     if now.split(":")[3:] != MIRRORED.split(":")[3:]:
@@ -1518,8 +1516,7 @@ def _ring_check() -> str | None:
     for R, n, B in ((6, 3, 3), (3, 10, 1)):
         P = R * n
         x = (torch.rand(R, n, 2, generator=gen) - 0.5) * (2.2 * k.R0)  # some past R0
-        xb, yb = (torch.cat([v.new_zeros(n), v, v.new_full((1,), 1e6), v.new_zeros(n)])
-                  for v in x.reshape(P, 2).T)
+        xb, yb = padded_planes(x)
         sums = torch.rand(4, P, generator=gen)
         sums[2:] = torch.randint(0, 3, (2, P), generator=gen).sort(0).values.float()
         lam_rows, theta, v0 = (torch.rand(R, 3, generator=gen), torch.rand(R, generator=gen),
@@ -1547,11 +1544,15 @@ def load() -> bool:
                 _lib = _build()
             except (OSError, RuntimeError, subprocess.SubprocessError) as err:
                 log.warning("native pair loop not built (%s); using the torch one", err)
-            why = None if _lib is None else _self_check()
+            try:  # read the mirrored source once for both checks (tens of ms)
+                now = fingerprint()
+            except (OSError, TypeError, SyntaxError):
+                now = None  # each check then says why
+            why = None if _lib is None else _self_check(now)
             if why is not None:
                 log.warning("native pair loop not used: %s", why)
             _loaded = _lib is not None and why is None
-            ring_why = _ring_check() if _loaded else None
+            ring_why = _ring_check(now) if _loaded else None
             if ring_why is not None:
                 log.warning("native ring step not used: %s", ring_why)
             _ring_loaded = _loaded and ring_why is None
@@ -1877,13 +1878,8 @@ def table_pair_energies(xs: torch.Tensor, ys: torch.Tensor, tables: list[torch.T
     _kernel("table_pair_energies")
     P = xs.shape[0] - 1
     out = torch.zeros(2, dtype=torch.float64)
-    xs, ys = xs.contiguous(), ys.contiguous()
-    for name, t in (("xs", xs), ("ys", ys)):
-        if t.dtype != torch.float32 or t.device.type != "cpu":
-            raise TypeError(f"table_pair_energies: {name} must be a CPU torch.float32 "
-                            f"tensor, got {t.dtype} on {t.device}")
     for table, r in zip(tables, rows, strict=True):
-        table = _checked("table_pair_energies", xs, ys, table, "table")[2]
+        xs, ys, table = _checked("table_pair_energies", xs, ys, table, "table")
         K, Q = table.shape
         if r is not None:
             r = r.contiguous()
