@@ -36,6 +36,15 @@ def _planes(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             torch.cat([x[..., 1].reshape(-1), sentinel]))
 
 
+def _forced_table(sim: tr.Simulation, capacity: tuple[int, ...] | None) -> StepPairs:
+    """The step table of ``sim``'s Verlet list with the layout ``capacity`` (None: the
+    chosen one), from the list's own search."""
+    s, nl, p = sim.state, sim.nlist, sim.params
+    nl.ensure_pairs()  # the C build leaves the list's own search for later
+    return step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles, p.n,
+                      s.types, p.sigma + nl.skin, capacity, adapt=False)
+
+
 def _cases(sim: tr.Simulation, xs: torch.Tensor, ys: torch.Tensor):
     """(table, rows, own x, own y) of the main table and of each overflow level."""
     sp = sim.step_pairs
@@ -53,11 +62,8 @@ def test_pair_sums_equal_the_compiled_torch_loop_bit_for_bit(capacity):
     ``rows``), the C loop gives inductor's sums exactly, and the eager torch loop's to
     float32 rounding."""
     sim = _dense()
-    s, nl, p = sim.state, sim.nlist, sim.params
-    nl.ensure_pairs()  # the C build leaves the list's own search for later
-    sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles, p.n,
-                    s.types, p.sigma + nl.skin, capacity, adapt=False)
-    sim.step_pairs = sp
+    s = sim.state
+    sp = sim.step_pairs = _forced_table(sim, capacity)
     xs, ys = _planes(s.positions)
     k = sim._k
     compiled = torch.compile(pair_block, dynamic=False)
@@ -86,10 +92,8 @@ def test_step_pair_sums_equal_the_torch_add_back_bit_for_bit(capacity):
     from torchrings.kernels import step_table_sums
 
     sim = _dense()
-    s, nl, p = sim.state, sim.nlist, sim.params
-    nl.ensure_pairs()
-    sp = step_pairs(nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group, nl.n_particles, p.n,
-                    s.types, p.sigma + nl.skin, capacity, adapt=False)
+    s = sim.state
+    sp = _forced_table(sim, capacity)
     xs, ys = _planes(s.positions)
     k = sim._k
     tensors = sp.tensors()
@@ -732,8 +736,7 @@ def test_fused_step_equals_the_pair_sums_then_the_ring_step_bit_for_bit(replicas
     sim = _dense(N=35 * replicas)
     s, k = sim.state, sim._k
     assert s.n_particles % 8 != 0
-    sp = step_pairs(*_list_pairs(sim), s.n_particles, p.n, s.types, p.sigma + 1.0,
-                    (1, 2, 24, 2, 16), adapt=False)
+    sp = _forced_table(sim, (1, 2, 24, 2, 16))
     t = sp.tensors()
     assert len(t) == 7 and all(int((lv.slot < lv.table.shape[1]).sum()) > 0
                                for lv in sp.levels)
@@ -760,10 +763,6 @@ def test_fused_step_equals_the_pair_sums_then_the_ring_step_bit_for_bit(replicas
                                               sim._v0, ref, replicas, c))
 
 
-def _list_pairs(sim: tr.Simulation) -> tuple[torch.Tensor, ...]:
-    nl = sim.nlist
-    nl.ensure_pairs()
-    return nl.pair_i, nl.pair_j, nl.pair_d2, nl.pair_group
 
 
 @pytest.mark.parametrize("n", [16, 17, 100, 1005, 5])
@@ -799,8 +798,7 @@ def test_table_pair_energies_in_c_equal_the_torch_sums():
 
     sim = _dense()
     s, p = sim.state, sim.params
-    sp = step_pairs(*_list_pairs(sim), s.n_particles, p.n, s.types, p.sigma + 1.0,
-                    (1, 2, 24, 2, 16), adapt=False)
+    sp = _forced_table(sim, (1, 2, 24, 2, 16))
     t = sp.tensors()
     assert len(t) == 7 and s.n_particles % 8 != 0
     got = table_pair_energies(s.positions, t, sim.coeffs)
