@@ -795,7 +795,8 @@ void splice_main(const int32_t* old, const int32_t* part, int64_t K0, int64_t P,
                  int64_t m, const int64_t* owner, int64_t threads, int32_t* out) {
   /* step_table.splice_replicas' main table (K0, P): replica b's columns from the part
      (block owner[b] >= 0 of it, (K0, S m), its indices shifted to b's, its sentinel
-     S m to P) or from the old table (owner[b] < 0) */
+     S m to P) or from the old table (owner[b] < 0; nothing to copy when out is old:
+     the splice in place) */
   const int64_t B = P / m;
   int64_t S = 0;
   for (int64_t b = 0; b < B; ++b) S += owner[b] >= 0;
@@ -806,7 +807,8 @@ void splice_main(const int32_t* old, const int32_t* part, int64_t K0, int64_t P,
     int32_t* dst = out + k * P + b * m;
     if (s < 0) {
       const int32_t* src = old + k * P + b * m;
-      for (int64_t i = 0; i < m; ++i) dst[i] = src[i];
+      if (src != dst)
+        for (int64_t i = 0; i < m; ++i) dst[i] = src[i];
     } else {
       const int32_t* src = part + k * Ps + s * m;
       const int32_t shift = (int32_t)((b - s) * m), none = (int32_t)Ps;
@@ -2153,15 +2155,17 @@ def _owners(replicas: torch.Tensor, B: int) -> torch.Tensor:
     return owner
 
 
-def splice_main(old: torch.Tensor, part: torch.Tensor, replicas: torch.Tensor
-                ) -> torch.Tensor:
+def splice_main(old: torch.Tensor, part: torch.Tensor, replicas: torch.Tensor,
+                in_place: bool = False) -> torch.Tensor:
     """The main table of :func:`torchrings.step_table.splice_replicas`, in C: the
-    columns of ``replicas`` (ascending) from ``part``, shifted, the others from ``old``."""
+    columns of ``replicas`` (ascending) from ``part``, shifted, the others from ``old``.
+    ``in_place``: written into ``old`` (only the columns of ``replicas`` are touched),
+    which is returned."""
     K0, P = old.shape
     m = part.shape[1] // replicas.shape[0]
     if part.shape[0] != K0:
         raise ValueError(f"splice: the part's main table has {part.shape[0]} rows, not {K0}")
-    out = _buffer((K0, P), torch.int32)
+    out = old if in_place else _buffer((K0, P), torch.int32)
     owner = _owners(replicas, P // m)
     i32 = torch.int32
     _kernel("splice_main").splice_main(_ptr(old, i32, "old", "splice"),

@@ -321,7 +321,7 @@ class Simulation:
         if layout(part.capacity) != layout(old.capacity):
             return False
         self.step_pairs = self._pairs = None
-        self._use_table(splice_replicas(old, part, rep, merged[-1]))
+        self._use_table(splice_replicas(old, part, rep, merged[-1], in_place=True))
         nl.mark_built(x, s.system, B, replicas=replicas)
         return True
 

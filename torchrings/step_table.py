@@ -50,6 +50,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from . import compile_options, native
@@ -271,20 +272,24 @@ def best_layout(P: int, above: list[int], growth: float, max_levels: int = MAX_L
     that order; every cost at once, in float64 with :func:`layout_cost`'s operations in
     its order (so the same sums: a test compares them). A loop over the ~kmax^2 / 2
     layouts made ``choose_capacity`` cost 2.0-8.1 ms at 31-66 neighbours (0.7-1.0 ms
-    this way) and the same 1.1 ms at 19 (``benchmarks/issue19/choose_capacity_ab.py``)."""
-    kmax, g2, f64 = len(above) - 2, growth * growth, torch.float64
-    q = torch.tensor([max(a, 16) for a in above[:kmax + 1]] + [16], dtype=f64)
+    this way in torch; in numpy, whose small arrays cost less per operation, 0.09 ms
+    against torch's 0.28 at 25 neighbours: a partial rebuild of a batch pays it each
+    time)
+    (``benchmarks/issue19/choose_capacity_ab.py``)."""
+    kmax, g2 = len(above) - 2, growth * growth
+    q = np.array([max(a, 16) for a in above[:kmax + 1]] + [16], dtype=np.float64)
     level = LEVEL_COST * P
-    k0 = torch.arange(1, max(kmax, 1) + 1)
-    rest = (kmax - k0).clamp(min=1).to(f64)
-    costs = [(k0 * P).to(f64) + g2 * rest * q[k0] + level]  # k0 <= kmax + 1
+    k0 = np.arange(1, max(kmax, 1) + 1)
+    rest = np.maximum(kmax - k0, 1).astype(np.float64)
+    costs = [(k0 * P).astype(np.float64) + g2 * rest * q[k0] + level]  # k0 <= kmax + 1
     if max_levels >= 2 and kmax > 2:
-        a, b = torch.meshgrid(torch.arange(1, kmax), torch.arange(1, kmax), indexing="ij")
+        a, b = np.meshgrid(np.arange(1, kmax), np.arange(1, kmax), indexing="ij")
         keep = a + b < kmax
         a, b = a[keep], b[keep]  # K0 major, as the loop's order
-        first = (a * P).to(f64) + (g2 * b.to(f64) * q[a] + level)
-        costs.append(first + g2 * (kmax - a - b).clamp(min=1).to(f64) * q[a + b] + level)
-    at = int(torch.argmin(torch.cat(costs)))
+        first = (a * P).astype(np.float64) + (g2 * b.astype(np.float64) * q[a] + level)
+        costs.append(first + g2 * np.maximum(kmax - a - b, 1).astype(np.float64)
+                     * q[a + b] + level)
+    at = int(np.argmin(np.concatenate(costs)))  # the first of equal least costs
     if at < k0.shape[0]:
         return (int(k0[at]),)
     at -= k0.shape[0]
@@ -337,7 +342,7 @@ def merge_counts(counts: torch.Tensor, part: torch.Tensor, replicas: torch.Tenso
 
 
 def splice_replicas(old: StepPairs, part: StepPairs, replicas: torch.Tensor,
-                    counts: torch.Tensor) -> StepPairs:
+                    counts: torch.Tensor, in_place: bool = False) -> StepPairs:
     """The batch's :class:`StepPairs` with the rows of ``replicas`` (int64 ``(S,)``,
     ascending) taken from ``part``, a build of those replicas alone (their particles
     ``0 .. S m - 1`` in the same order), and every other row from ``old``.
@@ -347,7 +352,9 @@ def splice_replicas(old: StepPairs, part: StepPairs, replicas: torch.Tensor,
     may be narrower (its extra slots are sentinels). Since each replica's cells are its
     own (:func:`torchrings.neighbors.cell_ids`), the result is the table a build of the
     whole batch at these positions gives, bit for bit (tested): gathers and copies only,
-    O(P), with no search."""
+    O(P), with no search. ``in_place``: ``old``'s main table is reused (its columns of
+    ``replicas`` overwritten; in C, where the other columns cost nothing) and ``old``
+    must not be used after."""
     P = old.main.shape[1]
     S = replicas.shape[0]
     m = part.main.shape[1] // S
@@ -357,7 +364,7 @@ def splice_replicas(old: StepPairs, part: StepPairs, replicas: torch.Tensor,
         raise ValueError(f"splice_replicas: the part's layout {layout(capacity)} is not the "
                          f"batch's {layout(old.capacity)}")
     if native.index_active(old.main):  # one pass over each table, in C
-        main = native.splice_main(old.main, part.main.contiguous(), replicas)
+        main = native.splice_main(old.main, part.main.contiguous(), replicas, in_place)
         levels = []
         for (start, K, Q), mine, theirs in zip(level_shapes(capacity), old.levels,
                                                part.levels, strict=True):
