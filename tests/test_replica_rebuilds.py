@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import math
 
 import pytest
 import torch
@@ -180,3 +181,24 @@ def test_rebuild_of_named_replicas_checks_them():
     whole = _whole_build(sim)
     assert all(torch.equal(a, b) for a, b in zip(whole.tensors(), sim.step_pairs.tensors(),
                                                  strict=True))
+
+
+def test_when_most_replicas_are_due_the_nearly_due_come_along():
+    """The policy's choice of replicas (``VerletList._due``) at a trigger: those past
+    ``REBUILD_ALONG`` of the limit; when they are ``REBUILD_MOST`` of the batch, also
+    those past ``REBUILD_MOST_ALONG`` of it, but never one that has hardly moved; all of
+    them is None."""
+    nl = VerletList(cutoff=1.0, skin=1.0, ring_size=10)
+    half = 0.5
+    along, low = neighbors.REBUILD_ALONG * half, neighbors.REBUILD_MOST_ALONG * half
+    few = [1.01 * half] + [0.9 * along] * 15  # one due: it alone
+    assert nl._due(few, half) == [0]
+    n_most = math.ceil(neighbors.REBUILD_MOST * 16)
+    most = [1.01 * half] + [1.05 * along] * (n_most - 1) + [1.05 * low] * 3
+    most += [0.5 * low] * (16 - len(most))
+    assert nl._due(most, half) == list(range(n_most + 3))
+    under = most[:]
+    under[n_most - 1] = 0.9 * along  # one fewer past REBUILD_ALONG: no others along
+    assert nl._due(under, half) == list(range(n_most - 1))
+    assert nl._due([1.01 * half] + [1.05 * low] * 15, half) == [0]
+    assert nl._due([1.01 * half] + [1.05 * along] * 15, half) is None

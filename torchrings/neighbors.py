@@ -40,7 +40,18 @@ SPEED_MARGIN = 1.5
 #: several small ones dearer), and a replica that moves at a fraction of the speed of
 #: the others is not rebuilt with them (benchmarks/RESULTS.md, issue 19, thirteenth
 #: session).
-REBUILD_ALONG = 0.5
+REBUILD_ALONG = 0.6
+#: When at least this fraction of the replicas is due by :data:`REBUILD_ALONG`, those past
+#: :data:`REBUILD_MOST_ALONG` of ``skin/2`` are rebuilt too: a build of most replicas
+#: costs nearly a whole one (a partial build's splice and level columns are O(all
+#: particles)), and the few left out would each soon need a build of their own, while a
+#: replica that has hardly moved (a slow one) still keeps its list. On the bench's
+#: 16 x 500 rings this rebuilt in 7% less time than ``REBUILD_ALONG = 0.5`` alone, and in
+#: 4% more than whole-batch builds (the cheapest for replicas that move alike); on a
+#: batch of Pe 0.2, 0.2, 0.8, 0.8 it keeps the slow replicas' lists as 0.5 did
+#: (benchmarks/RESULTS.md, issue 19, sixteenth session).
+REBUILD_MOST = 0.625
+REBUILD_MOST_ALONG = 0.2
 #: Adaptive skin (``target_steps > 0``): lists over which the mean list life is measured
 #: before the skin is reconsidered, the step in which the skin moves, and the relative
 #: change below which it stays (twice that to reverse the last move), so that the skin,
@@ -694,8 +705,12 @@ class VerletList:
     def _due(self, reach: list[float], half: float) -> list[int] | None:
         """The replicas to rebuild when one's ``reach`` (its displacement, plus a step's
         margin at sparse checks) has passed ``half``: those past ``REBUILD_ALONG * half``
-        too (None: all of them)."""
+        too, and when they are :data:`REBUILD_MOST` of all, those past
+        ``REBUILD_MOST_ALONG * half`` (None: all of them)."""
         due = [b for b, r in enumerate(reach) if r > REBUILD_ALONG * half]
+        if len(due) >= REBUILD_MOST * len(reach):
+            low = min(REBUILD_MOST_ALONG, REBUILD_ALONG) * half
+            due = [b for b, r in enumerate(reach) if r > low]
         return None if len(due) == len(reach) else due
 
     def update(self, positions: torch.Tensor, rebuild: Callable[..., None],

@@ -6,7 +6,8 @@ skin, eager steps with the C loops, seed 3: the same trajectory for every value 
 the rebuild times) runs STEPS steps in blocks of BLOCK, the values taking turns. It
 prints per value the build events, the replica builds, the milliseconds spent
 rebuilding (median block, scaled to the run) and per step. ALONG = 0 is the whole-batch
-policy (every replica rebuilt whenever one needs it).
+policy (every replica rebuilt whenever one needs it). A value ``A:M`` also sets
+``neighbors.REBUILD_MOST`` to M (2: never; sixteenth session), else it keeps its default.
 
     python benchmarks/issue19/replica_rebuilds.py CKPT [THREADS] [STEPS] [BLOCK] [ALONG,..] [PE,..]
 
@@ -27,9 +28,19 @@ import yaml
 torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 1)
 steps = int(sys.argv[3]) if len(sys.argv) > 3 else 600
 block = int(sys.argv[4]) if len(sys.argv) > 4 else 100
-alongs = [float(v) for v in (sys.argv[5] if len(sys.argv) > 5 else "0,0.8,1").split(",")]
+alongs = (sys.argv[5] if len(sys.argv) > 5 else "0,0.8,1").split(",")
 
 from torchrings import neighbors
+
+MOST = neighbors.REBUILD_MOST
+
+
+def policy(a: str) -> None:
+    """Set the rebuild policy of value ``a`` (``ALONG`` or ``ALONG:MOST``)."""
+    along, _, most = a.partition(":")
+    neighbors.REBUILD_ALONG = float(along)
+    neighbors.REBUILD_MOST = float(most) if most else MOST
+
 from torchrings.config import model_params
 from torchrings.simulation import Simulation
 from torchrings.state import RingState
@@ -59,7 +70,7 @@ counts0 = {}
 for r in range(steps // block):
     for a in (alongs if r % 2 == 0 else alongs[::-1]):
         sim = sims[a]
-        neighbors.REBUILD_ALONG = a
+        policy(a)
         if r == 1:  # the first block builds from scratch: counted from here on
             counts0[a] = (sim.nlist.n_builds, sim.nlist.n_replica_builds)
         spent[a].append(0.0)
@@ -74,7 +85,7 @@ for a, sim in sims.items():
     builds = sim.nlist.n_replica_builds - counts0[a][1]
     blocks = spent[a][1:]
     ms = statistics.median(blocks) * len(blocks) * 1e3
-    print(f"  ALONG {a:g}: {events} build events, {builds} replica builds "
+    print(f"  ALONG {a}: {events} build events, {builds} replica builds "
           f"({builds / max(events, 1):.2f} per event, {builds / B:.1f} per replica), "
           f"rebuild {ms:.0f} ms ({ms / (steps - block):.3f} ms per step; blocks "
           f"{min(blocks) * 1e3:.0f}-{max(blocks) * 1e3:.0f} ms)")
