@@ -56,7 +56,7 @@ for key, (sim, _) in sims.items():
         spent[key] += time.perf_counter() - t0
 
     sim.rebuild_neighbors = timed
-for key, (sim, name) in sims.items():  # build and settle under its policy
+for sim, name in sims.values():  # build and settle under its policy
     policy(name)
     sim.run(steps)
 times = {k: [] for k in sims}
