@@ -1845,26 +1845,39 @@ def normals_active(device: torch.device) -> bool:
     return _enabled and _loaded and device.type == "cpu"
 
 
-def normals(generators: Sequence[torch.Generator], n: int, dtype: torch.dtype
-            ) -> torch.Tensor:
+def normals(generators: Sequence[torch.Generator], n: int, dtype: torch.dtype,
+            steps: int = 1) -> torch.Tensor:
     """``torch.cat([torch.randn(n, generator=g, dtype=torch.float64) for g in
     generators]).to(dtype)``, bit for bit and leaving each generator where ``randn``
     leaves it, with the Box-Muller transform of ATen's CPU ``normal_fill`` in C over the
     threads (torch's runs it on one thread, in scalar code: about 5 times its uniform
-    draws). ``n < 16`` (another algorithm in torch) draws with ``torch.randn``."""
+    draws). ``n < 16`` (another algorithm in torch) draws with ``torch.randn``.
+
+    ``steps > 1``: that many such draws, one after the other, as ``(steps, B n)``: each
+    generator's uniforms of all of them in one call (``randn``'s uniforms are drawn one
+    after the other, so they are the same numbers), which saves a call per generator per
+    draw (:class:`torchrings.noise.RingNoise` draws the noise of several steps ahead)."""
+    if steps < 1:
+        raise ValueError(f"normals: steps = {steps} is invalid: allowed range is >= 1")
     if n < 16:
-        xi = torch.cat([torch.randn(n, generator=g, dtype=torch.float64) for g in generators])
-        return xi.to(dtype)
+        xi = torch.stack([torch.cat([torch.randn(n, generator=g, dtype=torch.float64)
+                                     for g in generators]) for _ in range(steps)])
+        return (xi[0] if steps == 1 else xi).to(dtype)
     _kernel("normals")
     wide = dtype == torch.float64
     if not wide and dtype != torch.float32:
         raise ValueError(f"normals: dtype must be float32 or float64, got {dtype}")
-    stride = n + (16 if n % 16 else 0)
-    u = torch.cat([torch.rand(stride, generator=g, dtype=torch.float64) for g in generators])
-    out = torch.empty(len(generators) * n, dtype=dtype)
-    _lib.normals(u.data_ptr(), len(generators), n, stride, torch.get_num_threads(),
+    stride = n + (16 if n % 16 else 0)  # ATen redraws a partial last block of 16
+    B = len(generators)
+    u = torch.empty(B, steps * stride, dtype=torch.float64)
+    for row, g in zip(u, generators, strict=True):  # torch.rand's draws, in place
+        row.uniform_(generator=g)
+    out = torch.empty(B * steps * n, dtype=dtype)  # (B, steps, n): each row's normals
+    _lib.normals(u.data_ptr(), B * steps, n, stride, torch.get_num_threads(),
                  None if wide else out.data_ptr(), out.data_ptr() if wide else None)
-    return out
+    if steps == 1:
+        return out
+    return out.view(B, steps, n).transpose(0, 1).reshape(steps, B * n)
 
 
 @torch.library.custom_op(f"{OP_NAMESPACE}::table_pair_energies", mutates_args=())

@@ -30,6 +30,7 @@ from .neighbors import (  # noqa: F401  (SPEED_MARGIN: was here)
     neighbor_pairs,
     worst_of,
 )
+from .noise import RingNoise
 from .params import ModelParams
 from .state import RingState
 from .step_table import (
@@ -177,7 +178,8 @@ class Simulation:
         if len(seeds) != state.n_systems:
             raise ValueError(f"got {len(seeds)} seeds for {state.n_systems} replicas")
         self.seeds = seeds
-        self.generators = [torch.Generator(device=state.device).manual_seed(s) for s in seeds]
+        self.noise = RingNoise([torch.Generator(device=state.device).manual_seed(s)
+                                for s in seeds], state.rings_per_system)
         self.compiled = bool(compile)
         if state.device.type == "cpu":
             native.load()  # the C pair loop and table build (built once), where they run
@@ -331,21 +333,21 @@ class Simulation:
                           self._diverged, stale=self.step_pairs is None)
 
     # ------------------------------------------------------------------ stepping
-    def _noise(self) -> torch.Tensor:
-        """One standard normal draw per ring from its replica's generator.
+    @property
+    def generators(self) -> list[torch.Generator]:
+        """One generator per replica, the noise's (:class:`~torchrings.noise.RingNoise`:
+        on the CPU they are drawn some steps ahead; :meth:`state_dict` keeps where
+        step-by-step drawing leaves them). Setting them restarts the noise from them."""
+        return self.noise.generators
 
-        Drawn in float64 and then cast, so that float32 and float64 runs of the same seed
-        see the same noise (to float32 rounding). On the CPU :func:`native.normals` draws
-        the same numbers bit for bit, its transform over the threads.
-        """
-        s = self.state
-        n = s.rings_per_system
-        if native.normals_active(s.device):
-            return native.normals(self.generators, n, s.dtype)
-        draws = [torch.randn(n, generator=g, device=s.device, dtype=torch.float64)
-                 for g in self.generators]
-        xi = draws[0] if len(draws) == 1 else torch.cat(draws)
-        return xi if s.dtype == torch.float64 else xi.to(s.dtype)
+    @generators.setter
+    def generators(self, generators: Sequence[torch.Generator]) -> None:
+        self.noise.generators = generators
+
+    def _noise(self) -> torch.Tensor:
+        """One standard normal draw per ring from its replica's generator (float64, then
+        cast: float32 and float64 runs of one seed see the same noise, to rounding)."""
+        return self.noise.draw(self.state.device, self.state.dtype)
 
     def step(self) -> None:
         """Advance one Euler-Maruyama step."""
@@ -426,7 +428,7 @@ class Simulation:
         listed = self.step_pairs is not None and nl.reference is not None
         return {
             "state": self.state.state_dict(),
-            "generators": [g.get_state() for g in self.generators],
+            "generators": self.noise.states(),
             "seeds": list(self.seeds),
             "neighbours": {"skin": nl.skin, "check_every": self.check_every,
                            "step_capacity": (list(self._step_capacity)
@@ -455,8 +457,7 @@ class Simulation:
                              f"this simulation's {tuple(self.state.positions.shape)}")
         self.state = st.to(self.state.device, self.state.dtype)
         self._ring_constants()
-        for g, gs in zip(self.generators, d["generators"], strict=True):
-            g.set_state(gs)
+        self.noise.set_states(d["generators"])
         self.seeds = list(d["seeds"])
         nb = d["neighbours"]
         nl = self.nlist
