@@ -27,8 +27,10 @@ from . import native
 
 #: Steps of noise drawn at once on the CPU, at most.
 NOISE_STEPS = 16
-#: ... and at most this many normals held (so a very large system draws fewer steps).
-NOISE_VALUES = 1 << 20
+#: ... and at most this many normals held (so a very large system draws fewer steps; its
+#: calls cost little beside its draws): 2 MiB of float64. With 1 << 20 the bench's 10^5
+#: rings peaked at 695 MiB against 655 before the noise was drawn ahead.
+NOISE_VALUES = 1 << 18
 
 
 class RingNoise:
