@@ -45,8 +45,9 @@ def test_drawn_ahead_noise_is_randn_step_by_step(n):
 
 def test_states_are_where_step_by_step_drawing_leaves_the_generators():
     """Mid-block, :meth:`states` equals the states of generators drawn one step at a
-    time, though the generators themselves are ahead; :meth:`set_states` drops the
-    steps drawn ahead and the next draws continue the step-by-step sequence."""
+    time, though the generators themselves are ahead (and keeps them so);
+    :meth:`set_states` drops the steps drawn ahead and the next draws continue the
+    step-by-step sequence."""
     _need_c_noise()
     cpu = torch.device("cpu")
     mine, ref = RingNoise(_gens(2), 40), _gens(2)
@@ -54,9 +55,10 @@ def test_states_are_where_step_by_step_drawing_leaves_the_generators():
         mine.draw(cpu, torch.float64)
         _randn(ref, 40)
     assert mine.ahead == noise.NOISE_STEPS - 5
-    assert not all(torch.equal(g.get_state(), r.get_state())
-                   for g, r in zip(mine.generators, ref, strict=True))
+    assert not all(torch.equal(g.get_state(), r.get_state())  # the generators are ahead
+                   for g, r in zip(mine._generators, ref, strict=True))
     states = mine.states()
+    assert mine.ahead == noise.NOISE_STEPS - 5
     assert all(torch.equal(s, r.get_state()) for s, r in zip(states, ref, strict=True))
     other = RingNoise(_gens(2, seed=50), 40)
     other.draw(cpu, torch.float64)
@@ -85,10 +87,12 @@ def test_a_run_checkpointed_mid_block_resumes_bit_for_bit(monkeypatch, stop):
     """Two replicas of 20 rings: a checkpoint taken 3 steps into a block (and at its
     end) holds the generator states of a run that draws step by step
     (``NOISE_STEPS = 1``), and resumes bit for bit, the noise drawn ahead again."""
+    _need_c_noise()
     p = tr.ModelParams(N=20, Pe=0.4)
     st = tr.init_state(p, seed=2, replicas=2)
     a = tr.Simulation(p, st, seed=4)
     a.run(stop)
+    assert a.noise.ahead == noise.NOISE_STEPS - stop
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     a.run(25)
@@ -112,9 +116,32 @@ def test_a_run_checkpointed_mid_block_resumes_bit_for_bit(monkeypatch, stop):
 def test_setting_the_generators_restarts_the_noise_from_them():
     """``sim.generators = ...`` (fresh generators) drops the noise drawn ahead from the
     old ones: the next step's noise is the new generators' first draw."""
+    _need_c_noise()
     p = tr.ModelParams(N=20, Pe=0.4)
     sim = tr.Simulation(p, tr.init_state(p, seed=2), seed=4)
     sim.run(2)
+    assert sim.noise.ahead > 0
     sim.generators = _gens(1, seed=11)
     want = _randn(_gens(1, seed=11), 20).to(sim.state.dtype)
     assert torch.equal(sim._noise(), want)
+
+
+def test_generators_read_mid_block_are_the_runs_and_changes_to_them_hold():
+    """Reading ``sim.generators`` mid-block puts them where step-by-step drawing leaves
+    them: their states are a step-by-step run's, and reseeding one of them in place, or
+    replacing one in the list, is the next step's noise."""
+    _need_c_noise()
+    p = tr.ModelParams(N=20, Pe=0.4)
+    sim = tr.Simulation(p, tr.init_state(p, seed=2, replicas=3), seed=4)
+    sim.run(3)
+    assert sim.noise.ahead > 0
+    ref = _gens(3, seed=4)
+    for _ in range(3):
+        _randn(ref, 20)
+    assert all(torch.equal(g.get_state(), r.get_state())
+               for g, r in zip(sim.generators, ref, strict=True))
+    sim.generators[0].manual_seed(99)
+    sim.generators[2] = torch.Generator().manual_seed(98)
+    ref[0].manual_seed(99)
+    ref[2].manual_seed(98)
+    assert torch.equal(sim._noise(), _randn(ref, 20).to(sim.state.dtype))

@@ -37,8 +37,10 @@ class RingNoise:
     """The per-step noise of ``n`` rings in each of the replicas of ``generators``.
 
     Attributes:
-        generators: one ``torch.Generator`` per replica (setting them drops the noise
-            drawn ahead).
+        generators: one ``torch.Generator`` per replica. Reading them first puts them
+            where step-by-step drawing leaves them (:meth:`sync`), so their states and
+            any change made to them or to the list hold for the next draw; setting them
+            drops the noise drawn ahead.
         n: rings per replica.
     """
 
@@ -48,6 +50,7 @@ class RingNoise:
 
     @property
     def generators(self) -> list[torch.Generator]:
+        self.sync()
         return self._generators
 
     @generators.setter
@@ -75,7 +78,8 @@ class RingNoise:
     def draw(self, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
         """The next step's ``(B n,)`` standard normals in ``dtype`` (drawn in float64,
         then cast: float32 and float64 runs of one seed see the same noise, to float32
-        rounding)."""
+        rounding). Drawn ahead, it is a view into the steps drawn together: clone it to
+        keep it."""
         if self._ahead is not None and self._used < self._ahead.shape[0]:
             return self._take(dtype)
         steps = self._steps_ahead(device)
@@ -116,6 +120,12 @@ class RingNoise:
                 torch.empty(self._used * stride, dtype=torch.float64).uniform_(generator=g)
             out.append(g.get_state())
         return out
+
+    def sync(self) -> None:
+        """Put the generators where step-by-step drawing leaves them and drop the noise
+        drawn ahead (the next draw draws it again, the same numbers)."""
+        if self.ahead:
+            self.set_states(self.states())
 
     def set_states(self, states: Sequence[torch.Tensor]) -> None:
         """Put each generator at ``states`` (from :meth:`states`), dropping the noise

@@ -124,6 +124,9 @@ class Simulation:
     orders a row's sums, is the batch's). Each replica's Verlet list is rebuilt when one
     of its own particles has moved ``skin/2`` (with the replicas that are close to it:
     :data:`~torchrings.neighbors.REBUILD_ALONG`); the others keep their rows.
+    :attr:`step_pairs` is the step's table, a new object at each rebuild; a partial
+    rebuild reuses the old object's ``main`` tensor in place, so a table kept from before
+    a rebuild must be copied (``StepPairs.tensors()``, cloned).
 
     Args:
         params: one :class:`ModelParams`, or one per replica (they may differ only in
@@ -335,9 +338,11 @@ class Simulation:
     # ------------------------------------------------------------------ stepping
     @property
     def generators(self) -> list[torch.Generator]:
-        """One generator per replica, the noise's (:class:`~torchrings.noise.RingNoise`:
-        on the CPU they are drawn some steps ahead; :meth:`state_dict` keeps where
-        step-by-step drawing leaves them). Setting them restarts the noise from them."""
+        """One generator per replica, the noise's (:class:`~torchrings.noise.RingNoise`).
+        Reading them puts them where step-by-step drawing leaves them (on the CPU the
+        noise is drawn some steps ahead; those steps are dropped and drawn again), so
+        their states are the run's and a change to them, or to the list, is the next
+        step's noise. Setting them restarts the noise from them."""
         return self.noise.generators
 
     @generators.setter
