@@ -1845,6 +1845,13 @@ def normals_active(device: torch.device) -> bool:
     return _enabled and _loaded and device.type == "cpu"
 
 
+def normals_stride(n: int) -> int:
+    """The uniforms ``torch.randn`` draws from a generator for ``n >= 16`` normals: ``n``,
+    and 16 more when ``n`` is not a multiple of 16 (ATen's ``normal_fill`` redraws a
+    partial last block of 16)."""
+    return n + (16 if n % 16 else 0)
+
+
 def normals(generators: Sequence[torch.Generator], n: int, dtype: torch.dtype,
             steps: int = 1) -> torch.Tensor:
     """``torch.cat([torch.randn(n, generator=g, dtype=torch.float64) for g in
@@ -1867,7 +1874,7 @@ def normals(generators: Sequence[torch.Generator], n: int, dtype: torch.dtype,
     wide = dtype == torch.float64
     if not wide and dtype != torch.float32:
         raise ValueError(f"normals: dtype must be float32 or float64, got {dtype}")
-    stride = n + (16 if n % 16 else 0)  # ATen redraws a partial last block of 16
+    stride = normals_stride(n)
     B = len(generators)
     u = torch.empty(B, steps * stride, dtype=torch.float64)
     for row, g in zip(u, generators, strict=True):  # torch.rand's draws, in place

@@ -111,13 +111,12 @@ class RingNoise:
         their states before the steps drawn ahead, advanced by the steps given out."""
         if not self.ahead:
             return [g.get_state() for g in self._generators]
-        stride = self.n + (16 if self.n % 16 else 0)  # native.normals' uniforms per step
+        drawn = self._used * native.normals_stride(self.n)  # the uniforms given out
         out = []
         for state in self._anchor:
             g = torch.Generator()
             g.set_state(state)
-            if self._used:
-                torch.empty(self._used * stride, dtype=torch.float64).uniform_(generator=g)
+            torch.empty(drawn, dtype=torch.float64).uniform_(generator=g)
             out.append(g.get_state())
         return out
 

@@ -271,11 +271,10 @@ def best_layout(P: int, above: list[int], growth: float, max_levels: int = MAX_L
     (``max_levels >= 2``) ``(K0, K1)`` with ``K0 + K1 < kmax``, the first of equal costs in
     that order; every cost at once, in float64 with :func:`layout_cost`'s operations in
     its order (so the same sums: a test compares them). A loop over the ~kmax^2 / 2
-    layouts made ``choose_capacity`` cost 2.0-8.1 ms at 31-66 neighbours (0.7-1.0 ms
-    this way in torch; in numpy, whose small arrays cost less per operation, 0.09 ms
-    against torch's 0.28 at 25 neighbours: a partial rebuild of a batch pays it each
-    time)
-    (``benchmarks/issue19/choose_capacity_ab.py``)."""
+    layouts made ``choose_capacity`` cost 2.0-8.1 ms at 31-66 neighbours, this way in
+    torch 0.7-1.0 ms, and both 1.1 ms at 19 (``benchmarks/issue19/choose_capacity_ab.py``).
+    In numpy, whose small arrays cost less per operation, it takes 0.09 ms against
+    torch's 0.28 at 25 neighbours, which every build pays, a batch's partial ones too."""
     kmax, g2 = len(above) - 2, growth * growth
     q = np.array([max(a, 16) for a in above[:kmax + 1]] + [16], dtype=np.float64)
     level = LEVEL_COST * P
